@@ -1,0 +1,54 @@
+"""Validation helpers with messages of the form 'ARG: expected ... but found ...'.
+
+Errors subclass built-ins (``ValueError``) so callers can catch them generically.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+
+class DarcValueError(ValueError):
+    """Bad input to a DARC function; the message names the argument."""
+
+
+def check_array(
+    name: str,
+    value,
+    shape: Sequence[int | None],
+    finite: bool = True,
+) -> np.ndarray:
+    """Return ``value`` as a float64 array after checking its shape and finiteness.
+
+    ``shape`` may hold ``None`` for a free axis. Raises :class:`DarcValueError` naming
+    ``name`` with the expected and the found shape, or the first non-finite entry.
+    """
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise DarcValueError(f"{name}: expected a numeric array but found {type(value).__name__} ({exc})") from None
+    exp = tuple(shape)
+    if arr.ndim != len(exp) or any(e is not None and e != f for e, f in zip(exp, arr.shape)):
+        pretty = "(" + ", ".join("N" if e is None else str(e) for e in exp) + (",)" if len(exp) == 1 else ")")
+        raise DarcValueError(f"{name}: expected shape {pretty} but found {arr.shape}")
+    if finite and not np.all(np.isfinite(arr)):
+        idx = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
+        raise DarcValueError(f"{name}: expected finite values but found {arr[idx]} at index {idx}")
+    return arr
+
+
+def check_spd(name: str, M: np.ndarray, semi: bool = False, tol: float = 1e-12) -> np.ndarray:
+    """Check that a square matrix is symmetric positive (semi-)definite."""
+    if M.shape[0] != M.shape[1]:
+        raise DarcValueError(f"{name}: expected a square matrix but found shape {M.shape}")
+    scale = max(1.0, float(np.max(np.abs(M))))
+    if not np.allclose(M, M.T, atol=1e-10 * scale, rtol=0):
+        raise DarcValueError(f"{name}: expected a symmetric matrix but found max |{name} - {name}'| = {np.max(np.abs(M - M.T)):.3g}")
+    lam = float(np.min(np.linalg.eigvalsh(M)))
+    if semi and lam < -tol * scale:
+        raise DarcValueError(f"{name}: expected positive semi-definite but found smallest eigenvalue {lam:.6g}")
+    if not semi and lam <= tol * scale:
+        raise DarcValueError(f"{name}: expected positive definite but found smallest eigenvalue {lam:.6g}")
+    return M

@@ -1,0 +1,290 @@
+"""Kinematic model of the Fetch mobile manipulator for DARC, loaded with Pinocchio.
+
+The joint vector of the paper is ``theta = [phi, q2, ..., q8]`` (8,): the base heading
+``phi`` followed by the seven arm joints. The model is built from our own URDF
+(``services/common/urdf/fetch.urdf``, written from ``shared/fetch_kinematics.md``) with a
+revolute-z root joint standing for the heading, and reduced by locking the wheels and the
+torso at a configured height.
+
+The end-effector pose ``s = [x, y, z, roll, pitch, yaw]`` (6,) is the pose of
+``gripper_link`` in the frame Xi, which sits at the base origin, moves with the base and does
+not rotate (DESIGN decision 3). Orientation is ``R = Rz(yaw) Ry(pitch) Rx(roll)``, and the
+Jacobian's orientation rows are Euler-angle rates (DESIGN decision 2):
+``J = [J_v ; E(rpy)^-1 J_w]`` with ``J_v, J_w`` the world-aligned frame Jacobian.
+
+Pinocchio conventions: the ``model`` is immutable and shared; each worker makes its own
+``data`` through :meth:`FetchModel.create_data` (or uses the instance's default one).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from services.common.errors import check_array
+
+NTHETA = 8
+"""Length of theta = [phi, q2..q8]."""
+NPOSE = 6
+"""Length of s = [x, y, z, roll, pitch, yaw]."""
+NU = 9
+"""Length of u = [v, phi_dot, q2_dot..q8_dot]."""
+
+ARM_JOINTS = (
+    "shoulder_pan_joint",
+    "shoulder_lift_joint",
+    "upperarm_roll_joint",
+    "elbow_flex_joint",
+    "forearm_roll_joint",
+    "wrist_flex_joint",
+    "wrist_roll_joint",
+)
+EE_FRAME = "gripper_link"
+THETA_NAMES = ("phi",) + ARM_JOINTS
+
+#: Torso height (m) at which the paper's Table 1 'Given' configuration lands nearest the
+#: paper's printed end-effector position; see ``darc model info``.
+DEFAULT_TORSO = 0.0
+
+
+def default_urdf() -> Path:
+    """Path of the shipped URDF."""
+    return Path(str(resources.files("services.common") / "urdf" / "fetch.urdf"))
+
+
+def wrap_angle(a):
+    """Wrap angles to (-pi, pi]. Works on scalars and arrays."""
+    a = np.asarray(a, dtype=float)
+    w = np.mod(a + math.pi, 2.0 * math.pi) - math.pi
+    return np.where(w == -math.pi, math.pi, w)
+
+
+@dataclass(frozen=True)
+class RobotLimits:
+    """Position and velocity limits in DARC's coordinates.
+
+    Attributes
+    ----------
+    lower, upper : (8,)
+        Position limits of theta. ``phi`` has none (it is treated relative to the current
+        heading, DESIGN decision 8) and is given as ``-pi, pi`` *relative*; continuous arm
+        joints get ``[-pi, pi]`` for sampling and the joint-limit penalty.
+    continuous : (8,) bool
+        True where the joint has no physical position limit (phi and the three roll joints).
+    u_max : (9,)
+        Velocity limits of ``u = [v, phi_dot, q2_dot..q8_dot]`` (m/s, rad/s).
+    """
+
+    lower: np.ndarray
+    upper: np.ndarray
+    continuous: np.ndarray
+    u_max: np.ndarray
+
+
+class FetchModel:
+    """Fetch forward kinematics ``f(theta)`` and Jacobian ``J(theta)``, batched over N.
+
+    Parameters
+    ----------
+    urdf : path, optional
+        URDF file; defaults to the shipped one.
+    torso : float
+        Height of the prismatic torso joint (m), held fixed; within [0, 0.38615].
+    base_v_max, base_w_max : float
+        Base speed limits (m/s, rad/s); the robot description gives none.
+    """
+
+    def __init__(
+        self,
+        urdf: str | Path | None = None,
+        torso: float = DEFAULT_TORSO,
+        base_v_max: float = 1.0,
+        base_w_max: float = 1.5,
+    ):
+        urdf = Path(urdf) if urdf is not None else default_urdf()
+        if not urdf.is_file():
+            raise FileNotFoundError(f"URDF not found: {urdf}")
+        full = pin.buildModelFromUrdf(str(urdf), pin.JointModelRZ())
+        tid = full.getJointId("torso_lift_joint")
+        lo, hi = full.lowerPositionLimit[full.idx_qs[tid]], full.upperPositionLimit[full.idx_qs[tid]]
+        if not (lo - 1e-12 <= torso <= hi + 1e-12):
+            raise ValueError(f"torso: expected a height within [{lo}, {hi}] m but found {torso}")
+        q_ref = pin.neutral(full)
+        q_ref[full.idx_qs[tid]] = torso
+        locked = [full.getJointId(n) for n in ("l_wheel_joint", "r_wheel_joint", "torso_lift_joint")]
+        self.full_model = full
+        self.model = pin.buildReducedModel(full, locked, q_ref)
+        self.torso = float(torso)
+        self.urdf = urdf
+        m = self.model
+        if m.nv != NTHETA:
+            raise RuntimeError(f"reduced model: expected nv = {NTHETA} but found {m.nv}")
+        self.ee_frame = m.getFrameId(EE_FRAME)
+        # Map theta (nv coordinates) to Pinocchio's q (continuous joints use cos/sin pairs).
+        self._idx_q = np.array([m.joints[j].idx_q for j in range(1, m.njoints)])
+        self._nq_j = np.array([m.joints[j].nq for j in range(1, m.njoints)])
+        names = tuple(m.names[1:])
+        if names != ("root_joint",) + ARM_JOINTS:
+            raise RuntimeError(f"reduced model joints: expected {('root_joint',) + ARM_JOINTS} but found {names}")
+        continuous = self._nq_j == 2
+        continuous[0] = True  # heading phi: unbounded
+        lower = np.full(NTHETA, -math.pi)
+        upper = np.full(NTHETA, math.pi)
+        vel = np.empty(NTHETA)
+        for i in range(NTHETA):
+            j = i + 1
+            iv = m.joints[j].idx_v
+            vel[i] = m.velocityLimit[iv]
+            if not continuous[i]:
+                iq = m.joints[j].idx_q
+                lower[i] = m.lowerPositionLimit[iq]
+                upper[i] = m.upperPositionLimit[iq]
+        vel[0] = base_w_max
+        self.limits = RobotLimits(
+            lower=lower, upper=upper, continuous=continuous,
+            u_max=np.concatenate([[base_v_max], vel]),
+        )
+        self.data = m.createData()
+
+    # ------------------------------------------------------------------ helpers
+    def create_data(self) -> pin.Data:
+        """A fresh Pinocchio ``Data`` for one worker."""
+        return self.model.createData()
+
+    def theta_to_q(self, theta: np.ndarray) -> np.ndarray:
+        """Pinocchio configurations for a batch of theta.
+
+        theta : (N, 8) -> q : (N, nq) with continuous joints as (cos, sin).
+        """
+        theta = np.atleast_2d(theta)
+        q = np.empty((theta.shape[0], self.model.nq))
+        for i, (iq, nq) in enumerate(zip(self._idx_q, self._nq_j)):
+            if nq == 1:
+                q[:, iq] = theta[:, i]
+            else:
+                q[:, iq] = np.cos(theta[:, i])
+                q[:, iq + 1] = np.sin(theta[:, i])
+        return q
+
+    def _check_theta(self, theta) -> tuple[np.ndarray, bool]:
+        arr = np.asarray(theta, dtype=float)
+        single = arr.ndim == 1
+        arr = check_array("theta", np.atleast_2d(arr), (None, NTHETA))
+        return arr, single
+
+    # ------------------------------------------------------------------ kinematics
+    def placements(self, theta: np.ndarray, data: pin.Data | None = None):
+        """End-effector position and rotation for a batch.
+
+        theta : (N, 8) -> (p : (N, 3), Rot : (N, 3, 3)).
+        """
+        th, _ = self._check_theta(theta)
+        data = data or self.data
+        q = self.theta_to_q(th)
+        p = np.empty((len(th), 3))
+        Rot = np.empty((len(th), 3, 3))
+        for n in range(len(th)):
+            pin.framesForwardKinematics(self.model, data, q[n])
+            M = data.oMf[self.ee_frame]
+            p[n] = M.translation
+            Rot[n] = M.rotation
+        return p, Rot
+
+    def fk(self, theta: np.ndarray, data: pin.Data | None = None) -> np.ndarray:
+        """Forward kinematics ``s = f(theta)`` in frame Xi.
+
+        theta : (8,) or (N, 8) -> s : (6,) or (N, 6), ``[x, y, z, roll, pitch, yaw]``.
+        """
+        th, single = self._check_theta(theta)
+        p, Rot = self.placements(th, data)
+        s = np.concatenate([p, rpy_from_matrix(Rot)], axis=1)
+        return s[0] if single else s
+
+    def fk_jacobian(self, theta: np.ndarray, data: pin.Data | None = None):
+        """Forward kinematics and Euler-rate Jacobian together.
+
+        theta : (8,) or (N, 8) -> (s : (N, 6), J : (N, 6, 8)) (leading N dropped for a single
+        configuration). ``J[:, 3:]`` maps theta_dot to [roll, pitch, yaw] rates.
+        """
+        th, single = self._check_theta(theta)
+        data = data or self.data
+        q = self.theta_to_q(th)
+        N = len(th)
+        p = np.empty((N, 3))
+        Rot = np.empty((N, 3, 3))
+        Jw = np.empty((N, 6, NTHETA))
+        model, fid, lwa = self.model, self.ee_frame, pin.LOCAL_WORLD_ALIGNED
+        for n in range(N):
+            Jw[n] = pin.computeFrameJacobian(model, data, q[n], fid, lwa)
+            pin.updateFramePlacement(model, data, fid)
+            M = data.oMf[fid]
+            p[n] = M.translation
+            Rot[n] = M.rotation
+        rpy = rpy_from_matrix(Rot)
+        J = Jw.copy()
+        J[:, 3:, :] = np.einsum("nij,njk->nik", euler_rate_inverse(rpy), Jw[:, 3:, :])
+        s = np.concatenate([p, rpy], axis=1)
+        if single:
+            return s[0], J[0]
+        return s, J
+
+    def jacobian(self, theta: np.ndarray, data: pin.Data | None = None) -> np.ndarray:
+        """Euler-rate Jacobian ``J(theta)``: (8,) -> (6, 8) or (N, 8) -> (N, 6, 8)."""
+        return self.fk_jacobian(theta, data)[1]
+
+    def clip_theta(self, theta: np.ndarray, phi_ref: float | np.ndarray = 0.0) -> np.ndarray:
+        """Clip bounded joints to their limits (continuous joints and phi are left alone)."""
+        th = np.array(theta, dtype=float)
+        b = ~self.limits.continuous
+        th[..., b] = np.clip(th[..., b], self.limits.lower[b], self.limits.upper[b])
+        return th
+
+    def within_limits(self, theta: np.ndarray, tol: float = 0.0) -> np.ndarray:
+        """Boolean (N,) : bounded joints within their limits (continuous joints always pass)."""
+        th = np.atleast_2d(theta)
+        b = ~self.limits.continuous
+        return np.all(
+            (th[:, b] >= self.limits.lower[b] - tol) & (th[:, b] <= self.limits.upper[b] + tol), axis=1
+        )
+
+    def random_theta(self, rng: np.random.Generator, n: int, margin: float = 0.0) -> np.ndarray:
+        """Uniform random configurations within limits (phi in [-pi, pi]); (n, 8)."""
+        lo = self.limits.lower + margin
+        hi = self.limits.upper - margin
+        return rng.uniform(lo, hi, size=(n, NTHETA))
+
+
+def rpy_from_matrix(Rot: np.ndarray) -> np.ndarray:
+    """ZYX Euler angles of rotation matrices, ``R = Rz(yaw) Ry(pitch) Rx(roll)``.
+
+    Rot : (N, 3, 3) -> rpy : (N, 3). Same convention as ``pinocchio.rpy.matrixToRpy``,
+    vectorised over N (checked against it in the tests).
+    """
+    r = np.arctan2(Rot[:, 2, 1], Rot[:, 2, 2])
+    p = np.arctan2(-Rot[:, 2, 0], np.hypot(Rot[:, 0, 0], Rot[:, 1, 0]))
+    y = np.arctan2(Rot[:, 1, 0], Rot[:, 0, 0])
+    return np.stack([r, p, y], axis=1)
+
+
+def euler_rate_inverse(rpy: np.ndarray) -> np.ndarray:
+    """``E(rpy)^-1`` mapping world angular velocity to ZYX Euler-angle rates.
+
+    rpy : (N, 3) -> (N, 3, 3). Same as ``pinocchio.rpy.computeRpyJacobianInverse(rpy,
+    pinocchio.WORLD)``, vectorised over N. Singular at pitch = +-pi/2.
+    """
+    _, p, y = rpy[:, 0], rpy[:, 1], rpy[:, 2]
+    cp, sp, cy, sy = np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    E = np.zeros((len(rpy), 3, 3))
+    E[:, 0, 0] = cy / cp
+    E[:, 0, 1] = sy / cp
+    E[:, 1, 0] = -sy
+    E[:, 1, 1] = cy
+    E[:, 2, 0] = cy * sp / cp
+    E[:, 2, 1] = sy * sp / cp
+    E[:, 2, 2] = 1.0
+    return E

@@ -1,0 +1,399 @@
+r"""Disturbance-aware Riccati recursion (Theorem 1 of the DARC paper), exact expected cost.
+
+Error dynamics (6) for one candidate with input matrix ``B = B(theta_bar)`` (6, 9):
+
+.. math::  e(k+1) = e(k) + B u(k) + \tilde r(k) - \tilde r(k+1) - D \omega(k+1),
+           \quad \omega \sim \mathcal N(\alpha, \Sigma)
+
+Cost-to-go (7): :math:`J^*(e, k) = e^\top P(k) e + 2 e^\top q(k) + c(k)`. With
+:math:`d = \tilde r(k) - \tilde r(k+1) - D\alpha`, :math:`P = P(k+1)`, :math:`M = R + B^\top P B`
+and :math:`W = B M^{-1} B^\top`:
+
+.. math::
+    P(k) &= Q + P - P W P                                   \quad (8a)\\
+    q(k) &= (I - P W)(P d + q(k+1))                         \quad (8b)\\
+    c(k) &= c(k+1) + d^\top P d + 2 d^\top q(k+1) + \mathrm{Tr}(\Sigma D^\top P D)
+            - \|P d + q(k+1)\|^2_{W}                         \quad \text{(exact, DESIGN decision 1)}\\
+    u^*(k) &= -M^{-1} B^\top (P (e(k) + d) + q(k+1))        \quad (9)
+
+with :math:`P(H) = Q`, :math:`q(H) = 0`, :math:`c(H) = \kappa\|\bar\theta - \theta_0\|^2 +
+w_\theta \exp(-\|\theta^{lim} - \bar\theta\|^2)`.
+
+The paper's printed (8c) replaces :math:`d^\top P d` by
+:math:`\|\tilde r(k) - \tilde r(k+1)\|_P^2 - 2 d^\top P D\alpha`, which equals the exact term plus
+:math:`\alpha^\top D^\top P D \alpha`; it is kept as ``c_form="paper"`` for the regression test
+that shows it disagrees with Monte Carlo when alpha != 0.
+
+Three evaluators of the same recursion are provided and agree to 1e-9 (tests):
+
+* :func:`solve_reference` — one candidate, the formulas above literally (9 x 9 solves);
+  also returns P, q, c for every k and the open-loop expected u*(0:H-1).
+* :func:`evaluate_numpy` — all candidates at once, batched numpy.
+* :func:`evaluate_compiled` — all candidates at once, a numba kernel using the push-through
+  identity :math:`W = G (I + P G)^{-1}`, :math:`G = B R^{-1} B^\top` (6 x 6 solves instead of
+  9 x 9), no allocation inside the loop. The default (fastest by ``darc bench planner``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+from numba import njit
+
+from services.common.errors import DarcValueError, check_array, check_spd
+from services.common.robot import NPOSE, NU, wrap_angle
+
+D_DEFAULT = np.vstack([np.eye(3), np.zeros((3, 3))])
+"""Disturbance map D = [I3 0]' (6, 3): the human disturbs position only."""
+
+
+# ---------------------------------------------------------------------------- inputs
+@dataclass(frozen=True)
+class CostWeights:
+    """Weights of problem (5), validated.
+
+    Attributes
+    ----------
+    Q : (6, 6)  tracking weight, symmetric PSD.
+    R : (9, 9)  control weight, symmetric PD.
+    kappa : float >= 0   weight of ``|theta_bar - theta0|^2``.
+    w_theta : float >= 0 weight of the joint-limit penalty.
+    """
+
+    Q: np.ndarray
+    R: np.ndarray
+    kappa: float = 1.0
+    w_theta: float = 1.0
+
+    def __post_init__(self):
+        Q = check_spd("Q", check_array("Q", self.Q, (NPOSE, NPOSE)), semi=True)
+        R = check_spd("R", check_array("R", self.R, (NU, NU)), semi=False)
+        for name in ("kappa", "w_theta"):
+            v = getattr(self, name)
+            if not np.isfinite(v) or v < 0:
+                raise DarcValueError(f"{name}: expected a finite value >= 0 but found {v}")
+        object.__setattr__(self, "Q", Q)
+        object.__setattr__(self, "R", R)
+
+    @classmethod
+    def paper(cls, q: float = 1500.0) -> "CostWeights":
+        """Q = q I6, R = I9, kappa = w_theta = 1 (Section 5.2)."""
+        return cls(Q=q * np.eye(NPOSE), R=np.eye(NU), kappa=1.0, w_theta=1.0)
+
+
+@dataclass(frozen=True)
+class Disturbance:
+    """Human disturbance ``omega ~ N(alpha, Sigma)`` per step, mapped by D (6, 3)."""
+
+    alpha: np.ndarray
+    Sigma: np.ndarray
+    D: np.ndarray = field(default_factory=D_DEFAULT.copy)
+
+    def __post_init__(self):
+        D = check_array("D", self.D, (NPOSE, None))
+        m = D.shape[1]
+        alpha = check_array("alpha", self.alpha, (m,))
+        Sigma = check_spd("Sigma", check_array("Sigma", self.Sigma, (m, m)), semi=True)
+        object.__setattr__(self, "D", D)
+        object.__setattr__(self, "alpha", alpha)
+        object.__setattr__(self, "Sigma", Sigma)
+
+    @classmethod
+    def none(cls) -> "Disturbance":
+        """alpha = 0, Sigma = 0 (the NHU methods)."""
+        return cls(alpha=np.zeros(3), Sigma=np.zeros((3, 3)))
+
+
+def check_horizon(H: int) -> int:
+    if not isinstance(H, (int, np.integer)) or isinstance(H, bool) or H < 1:
+        raise DarcValueError(f"H: expected an integer >= 1 but found {H!r}")
+    return int(H)
+
+
+def increments(r_tilde: np.ndarray, dist: Disturbance) -> np.ndarray:
+    """``d(k) = r~(k) - r~(k+1) - D alpha`` for k = 0..H-1, orientation differences wrapped.
+
+    r_tilde : (H+1, 6) -> d : (H, 6).
+    """
+    r = check_array("r_tilde", r_tilde, (None, NPOSE))
+    if r.shape[0] < 2:
+        raise DarcValueError(f"r_tilde: expected shape (H+1, 6) with H >= 1 but found {r.shape}")
+    diff = r[:-1] - r[1:]
+    diff[:, 3:] = wrap_angle(diff[:, 3:])
+    return diff - dist.D @ dist.alpha
+
+
+def pose_error(s: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """``e = s - r`` with orientation wrapped to (-pi, pi]; (..., 6)."""
+    e = np.asarray(s, dtype=float) - np.asarray(r, dtype=float)
+    e[..., 3:] = wrap_angle(e[..., 3:])
+    return e
+
+
+def input_matrix(phi: np.ndarray, J: np.ndarray, dt: float) -> np.ndarray:
+    """B(theta) per eq. (4) and DESIGN decision 3.
+
+    phi : (N,) heading, J : (N, 6, 8) -> B : (N, 6, 9),
+    ``B = dt [[cos phi, sin phi, 0, 0, 0, 0]' | J]``.
+    """
+    J = np.asarray(J, dtype=float)
+    phi = np.asarray(phi, dtype=float).reshape(-1)
+    B = np.zeros((J.shape[0], NPOSE, NU))
+    B[:, 0, 0] = np.cos(phi)
+    B[:, 1, 0] = np.sin(phi)
+    B[:, :, 1:] = J
+    return dt * B
+
+
+# ---------------------------------------------------------------------------- reference
+class RiccatiSolution(NamedTuple):
+    """Solution for one candidate.
+
+    P : (H+1, 6, 6), q : (H+1, 6), c : (H+1,)  the cost-to-go coefficients for k = 0..H.
+    J_star : float  ``e0' P(0) e0 + 2 e0' q(0) + c(0)``.
+    u : (H, 9)  u*(0:H-1) along the expected error path ``e(k+1) = e + B u + d``.
+    e : (H+1, 6) that expected error path.
+    """
+
+    P: np.ndarray
+    q: np.ndarray
+    c: np.ndarray
+    J_star: float
+    u: np.ndarray
+    e: np.ndarray
+
+
+def solve_reference(
+    B: np.ndarray,
+    d: np.ndarray,
+    e0: np.ndarray,
+    weights: CostWeights,
+    dist: Disturbance,
+    cH: float = 0.0,
+    c_form: str = "exact",
+) -> RiccatiSolution:
+    """Theorem 1 for one candidate, written as in the paper (M solved directly).
+
+    B : (6, 9), d : (H, 6) from :func:`increments`, e0 : (6,), cH : terminal c(H).
+    ``c_form`` is ``"exact"`` (DESIGN decision 1) or ``"paper"`` (printed (8c)).
+    """
+    if c_form not in ("exact", "paper"):
+        raise DarcValueError(f"c_form: expected 'exact' or 'paper' but found {c_form!r}")
+    B = check_array("B", B, (NPOSE, NU))
+    d = check_array("d", d, (None, NPOSE))
+    e0 = check_array("e0", e0, (NPOSE,))
+    H = check_horizon(d.shape[0])
+    Q, R = weights.Q, weights.R
+    Da = dist.D @ dist.alpha
+    DSD = dist.D @ dist.Sigma @ dist.D.T
+    P = np.empty((H + 1, NPOSE, NPOSE))
+    q = np.empty((H + 1, NPOSE))
+    c = np.empty(H + 1)
+    P[H], q[H], c[H] = Q, 0.0, cH
+    for k in range(H - 1, -1, -1):
+        Pn, qn = P[k + 1], q[k + 1]
+        M = R + B.T @ Pn @ B
+        W = B @ np.linalg.solve(M, B.T)
+        v = Pn @ d[k] + qn
+        P[k] = Q + Pn - Pn @ W @ Pn
+        P[k] = 0.5 * (P[k] + P[k].T)
+        q[k] = v - Pn @ W @ v
+        trace = float(np.sum(Pn * DSD))
+        if c_form == "exact":
+            head = d[k] @ Pn @ d[k] + 2.0 * d[k] @ qn
+        else:  # the paper's (8c) as printed
+            delta = d[k] + Da
+            head = delta @ Pn @ delta + 2.0 * d[k] @ (Pn @ (-Da) + qn)
+        c[k] = c[k + 1] + head + trace - v @ W @ v
+    J_star = float(e0 @ P[0] @ e0 + 2.0 * e0 @ q[0] + c[0])
+    u = np.empty((H, NU))
+    e = np.empty((H + 1, NPOSE))
+    e[0] = e0
+    for k in range(H):
+        M = R + B.T @ P[k + 1] @ B
+        u[k] = -np.linalg.solve(M, B.T @ (P[k + 1] @ (e[k] + d[k]) + q[k + 1]))
+        e[k + 1] = e[k] + B @ u[k] + d[k]
+    return RiccatiSolution(P, q, c, J_star, u, e)
+
+
+def control_law(B, P_next, q_next, e, d, R) -> np.ndarray:
+    """u*(k) per eq. (9): B (6, 9), P_next (6, 6), q_next (6,), e, d (6,), R (9, 9) -> (9,)."""
+    M = R + B.T @ P_next @ B
+    return -np.linalg.solve(M, B.T @ (P_next @ (e + d) + q_next))
+
+
+# ---------------------------------------------------------------------------- batched
+def _check_batch(B, e0, cH):
+    B = check_array("B", B, (None, NPOSE, NU))
+    N = B.shape[0]
+    if N < 1:
+        raise DarcValueError("B: expected at least one candidate but found shape (0, 6, 9)")
+    e0 = np.asarray(e0, dtype=float)
+    e0 = check_array("e0", np.broadcast_to(e0, (N, NPOSE)) if e0.shape == (NPOSE,) else e0, (N, NPOSE))
+    cH = np.asarray(cH, dtype=float)
+    cH = check_array("cH", np.broadcast_to(cH, (N,)) if cH.ndim == 0 else cH, (N,))
+    return B, np.ascontiguousarray(e0), np.ascontiguousarray(cH)
+
+
+def evaluate_numpy(B, d, e0, weights: CostWeights, dist: Disturbance, cH=0.0) -> np.ndarray:
+    """J* for every candidate with batched numpy. B : (N, 6, 9), e0 : (N, 6) or (6,),
+    cH : (N,) or scalar -> J* : (N,)."""
+    B, e0, cH = _check_batch(B, e0, cH)
+    d = check_array("d", d, (None, NPOSE))
+    H = check_horizon(d.shape[0])
+    Q, R = weights.Q, weights.R
+    DSD = dist.D @ dist.Sigma @ dist.D.T
+    N = B.shape[0]
+    Bt = B.transpose(0, 2, 1)
+    P = np.broadcast_to(Q, (N, NPOSE, NPOSE)).copy()
+    q = np.zeros((N, NPOSE))
+    c = cH.copy()
+    for k in range(H - 1, -1, -1):
+        M = R + Bt @ P @ B
+        W = B @ np.linalg.solve(M, Bt)
+        v = P @ d[k] + q
+        PW = P @ W
+        c = c + (P @ d[k]) @ d[k] + 2.0 * q @ d[k] + np.einsum("nij,ij->n", P, DSD) - np.einsum("ni,nij,nj->n", v, W, v)
+        q = v - np.einsum("nij,nj->ni", PW, v)
+        P = Q + P - PW @ P
+        P = 0.5 * (P + P.transpose(0, 2, 1))
+    return np.einsum("ni,nij,nj->n", e0, P, e0) + 2.0 * np.einsum("ni,ni->n", e0, q) + c
+
+
+@njit(cache=True, nogil=True)
+def _kernel(B, Rinv, Q, d, DSD, e0, cH, J_out, P0_out, q0_out):  # pragma: no cover - compiled
+    N = B.shape[0]
+    H = d.shape[0]
+    G = np.empty((6, 6))
+    BRi = np.empty((6, 9))
+    P = np.empty((6, 6))
+    Pn = np.empty((6, 6))
+    A = np.empty((6, 13))  # [I + P G | P | v]
+    q = np.empty(6)
+    v = np.empty(6)
+    Gv = np.empty(6)
+    for n in range(N):
+        # G = B R^-1 B'
+        for i in range(6):
+            for j in range(9):
+                s = 0.0
+                for l in range(9):
+                    s += B[n, i, l] * Rinv[l, j]
+                BRi[i, j] = s
+        for i in range(6):
+            for j in range(i, 6):
+                s = 0.0
+                for l in range(9):
+                    s += BRi[i, l] * B[n, j, l]
+                G[i, j] = s
+                G[j, i] = s
+        for i in range(6):
+            q[i] = 0.0
+            for j in range(6):
+                P[i, j] = Q[i, j]
+        c = cH[n]
+        for k in range(H - 1, -1, -1):
+            # v = P d + q ; head terms
+            dPd = 0.0
+            dq = 0.0
+            tr = 0.0
+            for i in range(6):
+                s = 0.0
+                for j in range(6):
+                    s += P[i, j] * d[k, j]
+                    tr += P[i, j] * DSD[i, j]
+                v[i] = s + q[i]
+                dPd += d[k, i] * s
+                dq += d[k, i] * q[i]
+            # augmented system [I + P G | P | v]
+            for i in range(6):
+                for j in range(6):
+                    s = 0.0
+                    for l in range(6):
+                        s += P[i, l] * G[l, j]
+                    A[i, j] = s + (1.0 if i == j else 0.0)
+                    A[i, 6 + j] = P[i, j]
+                A[i, 12] = v[i]
+            # Gaussian elimination with partial pivoting -> [I | (I+PG)^-1 P | (I+PG)^-1 v]
+            for col in range(6):
+                piv = col
+                best = abs(A[col, col])
+                for r in range(col + 1, 6):
+                    if abs(A[r, col]) > best:
+                        best = abs(A[r, col])
+                        piv = r
+                if piv != col:
+                    for j in range(13):
+                        t = A[col, j]
+                        A[col, j] = A[piv, j]
+                        A[piv, j] = t
+                inv = 1.0 / A[col, col]
+                for j in range(col, 13):
+                    A[col, j] *= inv
+                for r in range(6):
+                    if r != col:
+                        f = A[r, col]
+                        if f != 0.0:
+                            for j in range(col, 13):
+                                A[r, j] -= f * A[col, j]
+            # v' W v = (G v)' (I + P G)^-1 v
+            vWv = 0.0
+            for i in range(6):
+                s = 0.0
+                for j in range(6):
+                    s += G[i, j] * v[j]
+                Gv[i] = s
+            for i in range(6):
+                vWv += Gv[i] * A[i, 12]
+            c = c + dPd + 2.0 * dq + tr - vWv
+            for i in range(6):
+                q[i] = A[i, 12]
+                for j in range(6):
+                    Pn[i, j] = Q[i, j] + A[i, 6 + j]
+            for i in range(6):
+                for j in range(6):
+                    P[i, j] = 0.5 * (Pn[i, j] + Pn[j, i])
+        ePe = 0.0
+        eq = 0.0
+        for i in range(6):
+            s = 0.0
+            for j in range(6):
+                s += P[i, j] * e0[n, j]
+            ePe += e0[n, i] * s
+            eq += e0[n, i] * q[i]
+            q0_out[n, i] = q[i]
+            for j in range(6):
+                P0_out[n, i, j] = P[i, j]
+        J_out[n] = ePe + 2.0 * eq + c
+
+
+def evaluate_compiled(B, d, e0, weights: CostWeights, dist: Disturbance, cH=0.0, Rinv=None) -> np.ndarray:
+    """J* for every candidate with the compiled kernel. Same contract as :func:`evaluate_numpy`.
+
+    ``Rinv`` may pass a precomputed ``R^-1`` (9, 9) to skip the inversion.
+    """
+    B, e0, cH = _check_batch(B, e0, cH)
+    d = np.ascontiguousarray(check_array("d", d, (None, NPOSE)))
+    check_horizon(d.shape[0])
+    N = B.shape[0]
+    if Rinv is None:
+        Rinv = np.linalg.inv(weights.R)
+    DSD = dist.D @ dist.Sigma @ dist.D.T
+    J = np.empty(N)
+    P0 = np.empty((N, NPOSE, NPOSE))
+    q0 = np.empty((N, NPOSE))
+    _kernel(np.ascontiguousarray(B), np.ascontiguousarray(Rinv), np.ascontiguousarray(weights.Q), d,
+            np.ascontiguousarray(DSD), e0, cH, J, P0, q0)
+    return J
+
+
+EVALUATORS = {"compiled": evaluate_compiled, "numpy": evaluate_numpy}
+
+
+def warm_up() -> None:
+    """Compile (or load from cache) the numba kernel so the first plan is not slow."""
+    w = CostWeights.paper()
+    B = np.tile(np.eye(NPOSE, NU) * 0.1, (1, 1, 1))
+    evaluate_compiled(B, np.zeros((1, NPOSE)), np.zeros(NPOSE), w, Disturbance.none())
