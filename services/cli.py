@@ -1,0 +1,121 @@
+"""``darc`` command line: one entry point, one subcommand per job.
+
+    darc run --scenario A --method PO-HU --steps 500      one closed-loop episode (in process)
+    darc bench planner --json                             candidate-evaluation timings
+    darc model info                                       f(theta) of the paper's 'Given' pose
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+
+import numpy as np
+
+from services.common.errors import DarcValueError
+
+PAPER_GIVEN = {"x": 0.987, "y": 0.201, "z": 1.105, "roll": 1.266, "pitch": -0.046, "yaw": -0.093}
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from services.planner.core import PlannerConfig
+    from services.simulator.episode import EpisodeConfig, run_episode
+
+    pc = PlannerConfig(method=args.method, H=args.horizon, q_weight=args.q, eta=args.eta,
+                       solver=args.solver, evaluator=args.evaluator)
+    cfg = EpisodeConfig(scenario=args.scenario, steps=args.steps, seed=args.seed, planner=pc)
+    res = run_episode(cfg)
+    out = {"scenario": args.scenario, "method": args.method, "seed": args.seed, "eta": args.eta,
+           "H": args.horizon, "Q": f"{args.q} I6", **res.summary()}
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"scenario {args.scenario}_N  method {args.method}  seed {args.seed}  eta {args.eta}  "
+              f"H {args.horizon}  Q {args.q:g} I6  steps {out['steps']}")
+        print(f"total cost C_total (eq. 20): {out['total_cost']:.2f}")
+        print(f"mean tracking error: {out['tracking_error_m'] * 1000:.2f} mm")
+        print(f"plan time per step: p50 {out['plan_p50_ms']:.3f} ms, p99 {out['plan_p99_ms']:.3f} ms; "
+              f"commands clipped by the plant's limits: {out['saturated_steps']} steps")
+    return 0
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    if args.target == "planner":
+        from services.planner.bench import bench_planner
+
+        res = bench_planner(repeats=args.repeats, evaluator=args.evaluator)
+        if args.json:
+            print(json.dumps(res))
+        else:
+            print(f"evaluator {res['evaluator']}, {res['repeats']} repeats, one core: {res['pinned_one_core']}")
+            print(f"{'N':>5} {'H':>4} {'p50 ms':>9} {'p99 ms':>9}")
+            for r in res["results"]:
+                print(f"{r['candidates']:>5} {r['horizon']:>4} {r['p50_ms']:>9.4f} {r['p99_ms']:>9.4f}")
+    return 0
+
+
+def _cmd_model(args: argparse.Namespace) -> int:
+    from services.common.robot import FetchModel
+    from services.simulator.episode import THETA_GIVEN
+
+    m = FetchModel(torso=args.torso)
+    s = m.fk(np.array(THETA_GIVEN))
+    ours = dict(zip(PAPER_GIVEN, (float(v) for v in s)))
+    if args.json:
+        print(json.dumps({"theta": THETA_GIVEN, "torso": args.torso, "ours": ours, "paper": PAPER_GIVEN}))
+    else:
+        print(f"f(theta) for the paper's Table 1 'Given' theta = {list(THETA_GIVEN)}, torso {args.torso} m")
+        print(f"{'':>6} {'ours':>9} {'paper':>9}")
+        for k in PAPER_GIVEN:
+            print(f"{k:>6} {ours[k]:>9.4f} {PAPER_GIVEN[k]:>9.3f}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="darc", description="DARC: disturbance-aware redundant control")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("run", help="one closed-loop episode in process")
+    r.add_argument("--scenario", choices=("A", "B"), default="A")
+    r.add_argument("--method", default="PO-HU", help="PO-HU, PO-HU-1, pPO-HU, NPO-HU, PO-NHU, NPO-NHU")
+    r.add_argument("--steps", type=int, default=500)
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--eta", type=float, default=0.3, help="disturbance strength")
+    r.add_argument("--horizon", "-H", type=int, default=8)
+    r.add_argument("--q", type=float, default=1500.0, help="Q = q I6")
+    r.add_argument("--solver", choices=("closed_form", "qp"), default="closed_form")
+    r.add_argument("--evaluator", choices=("compiled", "numpy"), default="compiled")
+    r.add_argument("--json", action="store_true")
+    r.set_defaults(func=_cmd_run)
+
+    b = sub.add_parser("bench", help="benchmarks")
+    b.add_argument("target", choices=("planner",))
+    b.add_argument("--json", action="store_true")
+    b.add_argument("--repeats", type=int, default=300)
+    b.add_argument("--evaluator", choices=("compiled", "numpy"), default="compiled")
+    b.set_defaults(func=_cmd_bench)
+
+    m = sub.add_parser("model", help="robot model facts")
+    m.add_argument("what", choices=("info",))
+    m.add_argument("--torso", type=float, default=0.0)
+    m.add_argument("--json", action="store_true")
+    m.set_defaults(func=_cmd_model)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        return args.func(args)
+    except DarcValueError as exc:
+        print(f"darc: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,387 @@
+r"""Constrained tracking for ONE candidate: problem (5) of the DARC paper with B fixed, as a CasADi QP.
+
+For a chosen candidate ``theta_bar`` (so ``B = B(theta_bar)`` is fixed, Section 3.3) the
+remaining decision is the open-loop input sequence ``u(0:H-1)``. With the mean error path
+
+.. math::  \bar e(0) = e_0, \qquad \bar e(k+1) = \bar e(k) + B u(k) + d(k),
+           \qquad d(k) = \tilde r(k) - \tilde r(k+1) - D\alpha
+
+(``d`` from :func:`services.planner.riccati.increments`, which already subtracts ``D alpha``),
+the open-loop expected cost is
+
+.. math::
+    \mathcal J(u) = \mathbb E\Big[\sum_{k=0}^{H} \|e(k)\|_Q^2\Big] + \sum_{k=0}^{H-1}\|u(k)\|_R^2 + c_H
+    = \sum_{k=0}^{H} \|\bar e(k)\|_Q^2 + \sum_{k=0}^{H-1}\|u(k)\|_R^2 + c_H
+      + \underbrace{\sum_{k=0}^{H} \mathrm{Tr}\big(Q\, \mathrm{Cov}(e(k))\big)}_{= \frac{H(H+1)}{2}\mathrm{Tr}(Q D\Sigma D^\top)}
+
+because, for a fixed (open-loop) ``u``, ``e(k) - \bar e(k) = -D \sum_{j=1}^{k} (\omega(j) - \alpha)``
+has covariance ``Cov(e(k)) = k D Sigma D'`` whatever ``u`` is. The variance term is therefore a
+constant: it does not change the minimiser, but it is added so that the reported ``cost`` is
+the honest open-loop expected cost.
+
+Relation to the closed-form Riccati solution (:func:`services.planner.riccati.solve_reference`)
+-------------------------------------------------------------------------------------------
+* The minimiser of the unconstrained problem equals ``solve_reference(...).u`` (the Riccati law
+  applied along the mean error path) for every Sigma: P and q do not depend on Sigma.
+* The optimal open-loop cost equals the Riccati ``J_star`` **only when Sigma = 0**. When
+  Sigma != 0 the Riccati ``J_star`` is the expected cost of the *closed-loop* policy
+  ``u(k) = u*(e(k), k)``, which reacts to the realised disturbances; feedback helps, so
+  ``J_star`` is lower. Exactly,
+  ``open-loop cost - J_star = sum_{k=0}^{H-1} Tr(D Sigma D' ((H - k) Q - P(k+1))) >= 0``
+  since ``P(k+1) <= (H - k) Q``.
+
+Constraints (each optional)
+---------------------------
+* velocity box ``|u_i(k)| <= u_max_i`` (``u_max`` (9,), e.g. ``FetchModel().limits.u_max``;
+  ``+inf`` entries leave that input free);
+* joint positions over the horizon,
+  ``theta(k) = theta_bar + dt * sum_{j<k} u[1:](j) in [lower, upper]`` for k = 1..H, for the
+  bounded joints of a :class:`services.common.robot.RobotLimits` (continuous joints and the
+  heading phi are skipped; ``limits.continuous`` marks them).
+
+Solver
+------
+The QP is condensed (``u`` is the only variable, ``9 H`` of them) in numpy and solved with
+``casadi.conic`` using **DAQP**, an exact dual active-set solver shipped in the casadi wheel:
+it is silent, fast on dense problems of this size (~ms for H = 24) and returns the exact
+active-set solution (agreement with the closed form ~1e-12, far inside the required 1e-6).
+``qpoases`` (also exact active set) is accepted via ``solver="qpoases"``; it prints a banner on
+construction and is slower. One conic solver is built per ``(solver, H, number of constraint
+rows)`` and cached; the numeric data are passed at each call.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from typing import NamedTuple
+
+import casadi as ca
+import numpy as np
+
+from services.common.errors import DarcValueError, check_array
+from services.common.robot import NPOSE, NTHETA, NU
+from services.planner.riccati import CostWeights, Disturbance, check_horizon
+
+#: Solvers accepted by :func:`solve_constrained` with their casadi options.
+SOLVERS = {
+    "daqp": {},
+    "qpoases": {"printLevel": "none"},
+}
+
+#: DAQP exit flags (daqp/include/constants.h) -> text.
+_DAQP_STATUS = {
+    1: "optimal",
+    2: "optimal (soft constraints)",
+    -1: "infeasible",
+    -2: "cycling detected",
+    -3: "unbounded",
+    -4: "iteration limit reached",
+    -5: "nonconvex problem",
+    -6: "initial working set overdetermined",
+}
+
+#: Slack (in the constraint's own units) below which a constraint counts as active.
+ACTIVE_TOL = 1e-7
+
+
+class ConstrainedSolution(NamedTuple):
+    """Solution of the constrained QP for one candidate.
+
+    Attributes
+    ----------
+    u : (H, 9) ndarray
+        Optimal open-loop inputs ``u(0:H-1)``, ``u = [v, phi_dot, q2_dot..q8_dot]``.
+    cost : float
+        Open-loop expected cost of ``u`` (tracking along the mean path + control + ``cH`` + the
+        constant variance term ``H(H+1)/2 Tr(Q D Sigma D')``).
+    active : bool
+        True if any constraint (velocity box or joint limit) is active at ``u`` (slack below
+        :data:`ACTIVE_TOL`).
+    status : str
+        ``"optimal"`` on success, otherwise ``"<solver>: <reason>"``; ``u`` is then not to be
+        trusted.
+    """
+
+    u: np.ndarray
+    cost: float
+    active: bool
+    status: str
+
+
+# ---------------------------------------------------------------------------- helpers
+def mean_error_path(B: np.ndarray, d: np.ndarray, e0: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Mean error path ``e(k+1) = e(k) + B u(k) + d(k)``.
+
+    Parameters
+    ----------
+    B : (6, 9) ndarray
+    d : (H, 6) ndarray
+    e0 : (6,) ndarray
+    u : (H, 9) ndarray
+
+    Returns
+    -------
+    e : (H+1, 6) ndarray
+    """
+    steps = np.asarray(u, dtype=float) @ np.asarray(B, dtype=float).T + np.asarray(d, dtype=float)
+    e = np.empty((steps.shape[0] + 1, NPOSE))
+    e[0] = e0
+    e[1:] = e0 + np.cumsum(steps, axis=0)
+    return e
+
+
+def variance_cost(H: int, weights: CostWeights, dist: Disturbance) -> float:
+    """Constant part of the open-loop expected cost, ``sum_{k=0}^{H} k Tr(Q D Sigma D')``.
+
+    Parameters
+    ----------
+    H : int >= 1
+    weights : CostWeights
+    dist : Disturbance
+
+    Returns
+    -------
+    float
+        ``H (H + 1) / 2 * Tr(Q D Sigma D')``.
+    """
+    H = check_horizon(H)
+    DSD = dist.D @ dist.Sigma @ dist.D.T
+    return 0.5 * H * (H + 1) * float(np.sum(weights.Q * DSD))
+
+
+def open_loop_cost(
+    B: np.ndarray,
+    d: np.ndarray,
+    e0: np.ndarray,
+    u: np.ndarray,
+    weights: CostWeights,
+    dist: Disturbance,
+    cH: float = 0.0,
+) -> float:
+    """Open-loop expected cost of an input sequence (the objective of :func:`solve_constrained`).
+
+    Parameters
+    ----------
+    B : (6, 9) ndarray
+    d : (H, 6) ndarray
+        Mean increments from :func:`services.planner.riccati.increments`.
+    e0 : (6,) ndarray
+    u : (H, 9) ndarray
+    weights : CostWeights
+    dist : Disturbance
+    cH : float
+
+    Returns
+    -------
+    float
+        ``sum_{k=0}^{H} |e(k)|_Q^2 + sum_k |u(k)|_R^2 + cH + H(H+1)/2 Tr(Q D Sigma D')`` with
+        ``e`` the mean error path.
+    """
+    B = check_array("B", B, (NPOSE, NU))
+    d = check_array("d", d, (None, NPOSE))
+    H = check_horizon(d.shape[0])
+    e0 = check_array("e0", e0, (NPOSE,))
+    u = check_array("u", u, (H, NU))
+    e = mean_error_path(B, d, e0, u)
+    Q, R = weights.Q, weights.R
+    track = float(np.einsum("ki,ij,kj->", e, Q, e))
+    ctrl = float(np.einsum("ki,ij,kj->", u, R, u))
+    return track + ctrl + float(cH) + variance_cost(H, weights, dist)
+
+
+def joint_path(theta_bar: np.ndarray, u: np.ndarray, dt: float = 0.1) -> np.ndarray:
+    """Joint positions over the horizon, ``theta(k) = theta_bar + dt sum_{j<k} u[1:](j)``.
+
+    Parameters
+    ----------
+    theta_bar : (8,) ndarray
+    u : (H, 9) ndarray
+    dt : float
+
+    Returns
+    -------
+    theta : (H+1, 8) ndarray
+        ``theta[0] = theta_bar``.
+    """
+    theta_bar = check_array("theta_bar", theta_bar, (NTHETA,))
+    u = check_array("u", u, (None, NU))
+    out = np.empty((u.shape[0] + 1, NTHETA))
+    out[0] = theta_bar
+    out[1:] = theta_bar + dt * np.cumsum(u[:, 1:], axis=0)
+    return out
+
+
+@lru_cache(maxsize=64)
+def _conic(solver: str, n: int, m: int) -> ca.Function:
+    """A casadi conic solver for a dense QP with ``n`` variables and ``m`` linear rows."""
+    opts = dict(SOLVERS[solver])
+    opts["error_on_fail"] = False
+    return ca.conic(f"darc_qp_{solver}_{n}_{m}", solver, {"h": ca.Sparsity.dense(n, n), "a": ca.Sparsity.dense(m, n)}, opts)
+
+
+def _status(solver: str, stats: dict) -> str:
+    if stats.get("success", False):
+        return "optimal"
+    raw = stats.get("return_status")
+    if solver == "daqp":
+        try:
+            raw = _DAQP_STATUS.get(int(raw), raw)
+        except (TypeError, ValueError):
+            pass
+    return f"{solver}: {raw}"
+
+
+def _check_limits(limits, theta_bar: np.ndarray):
+    for attr in ("lower", "upper", "continuous"):
+        if not hasattr(limits, attr):
+            raise DarcValueError(f"limits: expected a RobotLimits with lower, upper, continuous but found {type(limits).__name__} without {attr!r}")
+    lower = check_array("limits.lower", limits.lower, (NTHETA,))
+    upper = check_array("limits.upper", limits.upper, (NTHETA,))
+    continuous = np.asarray(limits.continuous, dtype=bool)
+    if continuous.shape != (NTHETA,):
+        raise DarcValueError(f"limits.continuous: expected shape ({NTHETA},) but found {continuous.shape}")
+    bounded = ~continuous
+    bounded[0] = False  # phi: relative to the current heading, never bounded here
+    if np.any(lower[bounded] > upper[bounded]):
+        i = int(np.flatnonzero(bounded & (lower > upper))[0])
+        raise DarcValueError(f"limits: expected lower <= upper but found lower[{i}] = {lower[i]} > upper[{i}] = {upper[i]}")
+    out = bounded & ((theta_bar < lower) | (theta_bar > upper))
+    if np.any(out):
+        i = int(np.flatnonzero(out)[0])
+        raise DarcValueError(
+            f"theta_bar: expected bounded joints within [lower, upper] but found theta_bar[{i}] = {theta_bar[i]} "
+            f"outside [{lower[i]}, {upper[i]}]"
+        )
+    return lower, upper, np.flatnonzero(bounded)
+
+
+# ---------------------------------------------------------------------------- solve
+def solve_constrained(
+    B: np.ndarray,
+    d: np.ndarray,
+    e0: np.ndarray,
+    weights: CostWeights,
+    dist: Disturbance,
+    cH: float = 0.0,
+    u_max: np.ndarray | None = None,
+    theta_bar: np.ndarray | None = None,
+    limits=None,
+    dt: float = 0.1,
+    solver: str = "daqp",
+) -> ConstrainedSolution:
+    """Minimise the open-loop expected cost of problem (5) for one candidate under limits.
+
+    Parameters
+    ----------
+    B : (6, 9) ndarray
+        Input matrix ``B(theta_bar)`` (:func:`services.planner.riccati.input_matrix`).
+    d : (H, 6) ndarray
+        Mean increments ``r~(k) - r~(k+1) - D alpha`` (:func:`services.planner.riccati.increments`).
+    e0 : (6,) ndarray
+        Initial tracking error.
+    weights : CostWeights
+        Q (6, 6) and R (9, 9); kappa and w_theta enter only through ``cH``.
+    dist : Disturbance
+        ``alpha`` is already in ``d``; ``Sigma`` and ``D`` give the constant variance term.
+    cH : float
+        Terminal constant ``c(H)`` (pose-optimisation and joint-limit penalty), added to cost.
+    u_max : (9,) ndarray, optional
+        Velocity box ``|u_i(k)| <= u_max_i`` (> 0, ``inf`` allowed). None: no box.
+    theta_bar : (8,) ndarray, optional
+        Candidate configuration at k = 0; with ``limits``, enables the joint-position limits.
+    limits : RobotLimits, optional
+        Needs ``lower``, ``upper`` (8,) and ``continuous`` (8,) bool; continuous joints and
+        phi are skipped. Give both ``theta_bar`` and ``limits`` or neither.
+    dt : float
+        Control period (s) used to integrate joint positions.
+    solver : {"daqp", "qpoases"}
+        CasADi conic plugin (both exact active-set solvers).
+
+    Returns
+    -------
+    ConstrainedSolution
+        ``u`` (H, 9), ``cost`` (open-loop expected cost, see the module notes on why it exceeds
+        the Riccati ``J_star`` when Sigma != 0), ``active``, ``status``.
+
+    Raises
+    ------
+    ValueError
+        (:class:`~services.common.errors.DarcValueError`) naming the argument on bad shapes,
+        non-finite values, ``u_max <= 0``, ``dt <= 0``, ``theta_bar`` outside its limits, or
+        only one of ``theta_bar`` / ``limits`` given.
+    """
+    if solver not in SOLVERS:
+        raise DarcValueError(f"solver: expected one of {sorted(SOLVERS)} but found {solver!r}")
+    if not isinstance(weights, CostWeights):
+        raise DarcValueError(f"weights: expected a CostWeights but found {type(weights).__name__}")
+    if not isinstance(dist, Disturbance):
+        raise DarcValueError(f"dist: expected a Disturbance but found {type(dist).__name__}")
+    B = check_array("B", B, (NPOSE, NU))
+    d = check_array("d", d, (None, NPOSE))
+    H = check_horizon(d.shape[0])
+    e0 = check_array("e0", e0, (NPOSE,))
+    cH = float(check_array("cH", cH, ()))
+    dt_ = float(check_array("dt", dt, ()))
+    if dt_ <= 0:
+        raise DarcValueError(f"dt: expected a value > 0 but found {dt_}")
+    n = H * NU
+    Q, R = weights.Q, weights.R
+
+    # ---- condensed objective 0.5 x'Hx + g'x + const, x = vec(u) (row-major: x[9j:9j+9] = u(j))
+    # mean path e(k) = c(k) + sum_{j<k} B u(j), c(k) = e0 + sum_{j<k} d(j)
+    c = np.empty((H + 1, NPOSE))
+    c[0] = e0
+    c[1:] = e0 + np.cumsum(d, axis=0)
+    BQB = B.T @ Q @ B
+    idx = np.arange(H)
+    weight = H - np.maximum.outer(idx, idx)  # number of k > max(i, j)
+    Hm = 2.0 * np.kron(weight, BQB) + 2.0 * np.kron(np.eye(H), R)
+    tail = np.cumsum(c[::-1], axis=0)[::-1]  # tail[j] = sum_{k >= j} c(k)
+    g = 2.0 * (tail[1:] @ Q @ B).reshape(-1)  # g_j = 2 B'Q sum_{k > j} c(k)
+
+    # ---- bounds
+    if u_max is None:
+        lbx = np.full(n, -np.inf)
+        ubx = np.full(n, np.inf)
+        umax = None
+    else:
+        umax = check_array("u_max", u_max, (NU,), finite=False)
+        if np.any(np.isnan(umax)) or np.any(umax <= 0):
+            raise DarcValueError(f"u_max: expected values > 0 (inf allowed) but found {umax}")
+        ubx = np.tile(umax, H)
+        lbx = -ubx
+
+    # ---- joint-position rows
+    if (theta_bar is None) != (limits is None):
+        missing = "limits" if limits is None else "theta_bar"
+        raise DarcValueError(f"{missing}: expected theta_bar and limits given together but found {missing} = None")
+    if theta_bar is not None:
+        th = check_array("theta_bar", theta_bar, (NTHETA,))
+        lower, upper, bidx = _check_limits(limits, th)
+        nb = len(bidx)
+        A = np.zeros((H * nb, n))
+        for k in range(1, H + 1):
+            for r, i in enumerate(bidx):
+                A[(k - 1) * nb + r, [j * NU + 1 + i for j in range(k)]] = dt_
+        lba = np.tile(lower[bidx] - th[bidx], H)
+        uba = np.tile(upper[bidx] - th[bidx], H)
+    else:
+        th, bidx = None, np.empty(0, dtype=int)
+        A = np.zeros((0, n))
+        lba = uba = np.zeros(0)
+
+    qp = _conic(solver, n, A.shape[0])
+    res = qp(h=Hm, g=g, a=A, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
+    status = _status(solver, qp.stats())
+    x = np.array(res["x"], dtype=float).reshape(-1)
+    u = x.reshape(H, NU)
+
+    active = False
+    if umax is not None:
+        fin = np.isfinite(ubx)
+        active |= bool(np.any(np.abs(x[fin]) >= ubx[fin] - ACTIVE_TOL))
+    if A.shape[0]:
+        Ax = A @ x
+        active |= bool(np.any(Ax - lba <= ACTIVE_TOL) or np.any(uba - Ax <= ACTIVE_TOL))
+    cost = open_loop_cost(B, d, e0, u, weights, dist, cH) if np.all(np.isfinite(u)) else float("nan")
+    return ConstrainedSolution(u=u, cost=cost, active=active, status=status)

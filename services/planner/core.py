@@ -1,0 +1,275 @@
+"""Algorithm 1 of the DARC paper: disturbance-aware MPC tracking with pose optimisation.
+
+One call of :meth:`Planner.plan` does, for the current configuration ``theta0`` and base pose:
+
+1. candidate set Theta (from a :class:`~services.planner.candidates.CandidateGenerator`, or
+   ``{theta0}`` without pose optimisation);
+2. for every candidate: ``J(theta_bar)``, ``B(theta_bar)``, the Riccati recursion of Theorem 1
+   and ``J*(theta_bar)`` (one batched/compiled call for the whole set);
+3. ``theta_bar* = argmin J*``, pose control ``u_bar = (theta_bar* - theta0) / tau`` and the
+   combined command ``u = u*(0) + [0, u_bar]`` (DESIGN decision 9: never saturated here; the
+   result says whether it exceeds the robot's limits).
+
+The six methods of the paper's Table 3 are configurations of the same code (:data:`METHODS`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from services.common.errors import DarcValueError, check_array
+from services.common.robot import NPOSE, NTHETA, NU, FetchModel, wrap_angle
+from services.planner import riccati
+from services.planner.candidates import CandidateGenerator, NullSpaceGenerator
+from services.planner.riccati import CostWeights, Disturbance
+
+
+@dataclass(frozen=True)
+class Method:
+    """One of the paper's compared methods.
+
+    pose_optimisation : evaluate a candidate set (PO) or only theta0 (NPO).
+    n_candidates : |Theta|.
+    period : pose optimisation every ``period`` steps (pPO-HU: 5); other steps are NPO.
+    human_uncertainty : use alpha, Sigma inside the planner (HU) or zero them (NHU).
+    """
+
+    name: str
+    pose_optimisation: bool = True
+    n_candidates: int = 20
+    period: int = 1
+    human_uncertainty: bool = True
+
+
+METHODS: dict[str, Method] = {
+    m.name: m
+    for m in (
+        Method("PO-HU", True, 20, 1, True),
+        Method("PO-HU-1", True, 1, 1, True),
+        Method("pPO-HU", True, 20, 5, True),
+        Method("NPO-HU", False, 1, 1, True),
+        Method("PO-NHU", True, 20, 1, False),
+        Method("NPO-NHU", False, 1, 1, False),
+    )
+}
+"""Table 3's methods; ``PO-HU-1`` is PO-HU with |Theta| = 1."""
+
+
+def get_method(name: str) -> Method:
+    try:
+        return METHODS[name]
+    except KeyError:
+        raise DarcValueError(f"method: expected one of {sorted(METHODS)} but found {name!r}") from None
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Planner settings (paper Section 5.2 defaults for the N experiments).
+
+    H : planning horizon. dt : control period (s). tau : time (s) over which the pose change
+    ``theta_bar* - theta0`` is commanded (Algorithm 1, line 13). include_current : add theta0
+    itself to the candidate set, so pose optimisation can always choose to stay (the paper
+    leaves this open; with False the planner must switch to a sampled pose). evaluator : ``compiled``
+    (numba kernel) or ``numpy``. solver : ``closed_form`` (eq. (9)) or ``qp`` (CasADi QP with
+    the robot's velocity limits for the chosen candidate).
+    """
+
+    method: str = "PO-HU"
+    H: int = 8
+    dt: float = 0.1
+    tau: float = 0.1
+    q_weight: float = 1500.0
+    r_weight: float = 1.0
+    kappa: float = 1.0
+    w_theta: float = 1.0
+    alpha: tuple[float, float, float] = (0.0035, 0.0055, 0.0027)
+    sigma_std: tuple[float, float, float] = (0.011, 0.02, 0.013)
+    eta: float = 0.3
+    sigma_is_std: bool = True
+    evaluator: str = "compiled"
+    solver: str = "closed_form"
+    include_current: bool = True
+
+    def __post_init__(self):
+        get_method(self.method)
+        riccati.check_horizon(self.H)
+        for name in ("dt", "tau"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise DarcValueError(f"{name}: expected a finite value > 0 but found {v}")
+        if self.evaluator not in riccati.EVALUATORS:
+            raise DarcValueError(f"evaluator: expected one of {sorted(riccati.EVALUATORS)} but found {self.evaluator!r}")
+        if self.solver not in ("closed_form", "qp"):
+            raise DarcValueError(f"solver: expected 'closed_form' or 'qp' but found {self.solver!r}")
+        if not (np.isfinite(self.eta) and self.eta >= 0):
+            raise DarcValueError(f"eta: expected a finite value >= 0 but found {self.eta}")
+
+    def weights(self) -> CostWeights:
+        return CostWeights(Q=self.q_weight * np.eye(NPOSE), R=self.r_weight * np.eye(NU),
+                           kappa=self.kappa, w_theta=self.w_theta)
+
+    def disturbance(self) -> Disturbance:
+        """The human model's (alpha, Sigma). DESIGN decision 4: entries of ``sigma_std`` are
+        per-step standard deviations scaled by eta (``Sigma = diag((eta std)^2)``); with
+        ``sigma_is_std=False`` the paper's literal ``Sigma = eta diag(std)`` is used."""
+        s = np.asarray(self.sigma_std, dtype=float)
+        Sigma = np.diag((self.eta * s) ** 2) if self.sigma_is_std else self.eta * np.diag(s)
+        return Disturbance(alpha=np.asarray(self.alpha, dtype=float), Sigma=Sigma)
+
+
+class PlanResult(NamedTuple):
+    """Result of one planning step.
+
+    u : (9,) command ``u*(0) + [0, u_bar]``.  u_seq : (H, 9) u*(0:H-1) of the chosen candidate.
+    theta_bar : (8,) chosen configuration.  u_bar : (8,) pose control.
+    candidates : (N, 8), J_star : (N,) their expected costs, index : argmin.
+    exceeds_limits : whether |u| > u_max anywhere.  pose_optimised : whether a candidate set
+    was evaluated this step.  note : generator summary.  timings : seconds per stage.
+    """
+
+    u: np.ndarray
+    u_seq: np.ndarray
+    theta_bar: np.ndarray
+    u_bar: np.ndarray
+    candidates: np.ndarray
+    J_star: np.ndarray
+    index: int
+    exceeds_limits: bool
+    pose_optimised: bool
+    note: str
+    timings: dict
+
+
+class Evaluation(NamedTuple):
+    """J_star : (N,), index : argmin, B : (N, 6, 9), e0 : (N, 6), d : (H, 6), cH : (N,)."""
+
+    J_star: np.ndarray
+    index: int
+    B: np.ndarray
+    e0: np.ndarray
+    d: np.ndarray
+    cH: np.ndarray
+
+
+def terminal_cost(theta_bar: np.ndarray, theta0: np.ndarray, model: FetchModel, kappa: float,
+                  w_theta: float) -> np.ndarray:
+    """c(H) = kappa |theta_bar - theta0|^2 + w_theta exp(-|theta_lim - theta_bar|^2).
+
+    theta_bar : (N, 8), theta0 : (8,) -> (N,). ``theta_lim`` is, per joint, the nearer of its
+    two limits; continuous joints use [-pi, pi] on the wrapped angle and the heading phi uses
+    [-pi, pi] relative to theta0's heading (DESIGN decision 8). The differences to theta0 are
+    wrapped for phi and the continuous joints.
+    """
+    lim = model.limits
+    delta = theta_bar - theta0
+    delta[:, lim.continuous] = wrap_angle(delta[:, lim.continuous])
+    x = theta_bar.copy()
+    x[:, lim.continuous] = wrap_angle(x[:, lim.continuous])
+    x[:, 0] = delta[:, 0]  # heading relative to the current one
+    dist = np.minimum(x - lim.lower, lim.upper - x)
+    return kappa * np.sum(delta**2, axis=1) + w_theta * np.exp(-np.sum(dist**2, axis=1))
+
+
+class Planner:
+    """Algorithm 1 over a candidate generator. Stateless apart from the step counter used by
+    periodic pose optimisation (``pPO``) and a random generator for candidate draws."""
+
+    def __init__(self, config: PlannerConfig, model: FetchModel | None = None,
+                 generator: CandidateGenerator | None = None, seed: int = 0):
+        self.config = config
+        self.method = get_method(config.method)
+        self.model = model or FetchModel()
+        self.generator = generator or NullSpaceGenerator(self.model)
+        self.rng = np.random.default_rng(seed)
+        self.weights = config.weights()
+        self.dist_true = config.disturbance()
+        self.dist = self.dist_true if self.method.human_uncertainty else Disturbance.none()
+        self._Rinv = np.linalg.inv(self.weights.R)
+        self._evaluate = riccati.EVALUATORS[config.evaluator]
+        self.step = 0
+        if config.evaluator == "compiled":
+            riccati.warm_up()
+
+    def reset(self, seed: int | None = None) -> None:
+        self.step = 0
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+
+    def evaluate(self, cand: np.ndarray, theta0: np.ndarray, base_xy: np.ndarray,
+                 r_window: np.ndarray) -> "Evaluation":
+        """Steps 4-10 of Algorithm 1 for a whole candidate set in one call.
+
+        cand : (N, 8), theta0 : (8,), base_xy : (2,), r_window : (H+1, 6) -> :class:`Evaluation`
+        with J* : (N,) and the per-candidate B : (N, 6, 9), e0 : (N, 6), cH : (N,), d : (H, 6).
+        """
+        cfg = self.config
+        s, J = self.model.fk_jacobian(cand)
+        B = riccati.input_matrix(cand[:, 0], J, cfg.dt)
+        s[:, :2] += base_xy
+        e0 = riccati.pose_error(s, r_window[0])
+        d = riccati.increments(r_window, self.dist)
+        cH = terminal_cost(cand, theta0, self.model, cfg.kappa, cfg.w_theta)
+        if self._evaluate is riccati.evaluate_compiled:
+            J_star = riccati.evaluate_compiled(B, d, e0, self.weights, self.dist, cH, Rinv=self._Rinv)
+        else:
+            J_star = self._evaluate(B, d, e0, self.weights, self.dist, cH)
+        return Evaluation(J_star, int(np.argmin(J_star)), B, e0, d, cH)
+
+    def plan(self, theta0: np.ndarray, base_xy: np.ndarray, r_window: np.ndarray,
+             candidates: np.ndarray | None = None) -> PlanResult:
+        """One planning step.
+
+        theta0 : (8,) current configuration. base_xy : (2,) base position (inertial frame).
+        r_window : (H+1, 6) reference: the observed human pose r(0) followed by the nominal or
+        forecast poses r~(1..H) (only differences r~(k) - r~(k+1) enter besides r(0)).
+        candidates : (N, 8) optional explicit candidate set (overrides the generator).
+        """
+        cfg, meth = self.config, self.method
+        t0 = time.perf_counter()
+        theta0 = check_array("theta0", theta0, (NTHETA,))
+        base_xy = check_array("base_xy", base_xy, (2,))
+        r_window = check_array("r_window", r_window, (cfg.H + 1, NPOSE))
+        do_po = meth.pose_optimisation and (self.step % meth.period == 0)
+        note = ""
+        if candidates is not None:
+            cand = check_array("candidates", candidates, (None, NTHETA))
+            if len(cand) == 0:
+                raise DarcValueError("candidates: expected at least one row but found shape (0, 8)")
+            do_po = True
+        elif do_po:
+            cs = self.generator.generate(theta0, meth.n_candidates, self.rng)
+            cand, note = cs.theta, cs.note
+            if cfg.include_current and not cs.fallback:
+                cand = np.vstack([theta0[None], cand])
+        else:
+            cand = theta0[None]
+        t1 = time.perf_counter()
+        ev = self.evaluate(cand, theta0, base_xy, r_window)
+        J_star, B, e0, d, cH, idx = ev.J_star, ev.B, ev.e0, ev.d, ev.cH, ev.index
+        t2 = time.perf_counter()
+        theta_bar = cand[idx].copy()
+        sol = riccati.solve_reference(B[idx], d, e0[idx], self.weights, self.dist, float(cH[idx]))
+        u_seq = sol.u
+        if cfg.solver == "qp":
+            from services.planner.constrained import solve_constrained
+
+            csol = solve_constrained(B[idx], d, e0[idx], self.weights, self.dist, float(cH[idx]),
+                                     u_max=self.model.limits.u_max)
+            u_seq = csol.u
+        delta = theta_bar - theta0
+        delta[self.model.limits.continuous] = wrap_angle(delta[self.model.limits.continuous])
+        u_bar = delta / cfg.tau
+        u = u_seq[0].copy()
+        u[1:] += u_bar
+        t3 = time.perf_counter()
+        self.step += 1
+        return PlanResult(
+            u=u, u_seq=u_seq, theta_bar=theta_bar, u_bar=u_bar, candidates=cand, J_star=J_star,
+            index=idx, exceeds_limits=bool(np.any(np.abs(u) > self.model.limits.u_max)),
+            pose_optimised=do_po, note=note,
+            timings={"candidates": t1 - t0, "evaluate": t2 - t1, "control": t3 - t2, "total": t3 - t0},
+        )

@@ -1,0 +1,80 @@
+"""Robot plants behind one interface: the in-process kinematic plant (this module) and, later,
+pybullet and a hardware bridge.
+
+A plant holds the robot's state, applies velocity commands ``u = [v, phi_dot, q2_dot..q8_dot]``
+(9,) for one period under the robot's velocity and position limits, and reports the state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from services.common.errors import check_array
+from services.common.robot import NTHETA, NU, FetchModel
+
+
+@dataclass(frozen=True)
+class RobotState:
+    """base : (3,) [x, y, phi] inertial; theta : (8,) [phi, q2..q8]; ee : (6,) end-effector
+    pose in the inertial frame; saturated : whether the last command was clipped."""
+
+    base: np.ndarray
+    theta: np.ndarray
+    ee: np.ndarray
+    saturated: bool = False
+
+
+class Plant(Protocol):
+    def reset(self, base: np.ndarray, arm: np.ndarray) -> RobotState: ...
+    def apply(self, u: np.ndarray) -> RobotState: ...
+    def state(self) -> RobotState: ...
+
+
+class KinematicPlant:
+    """Base per eq. (2), joints integrated from velocities, limits enforced.
+
+    Commands are saturated element-wise to ``u_max``; bounded joints are clipped to their
+    position limits (the velocity into a limit is cut so the joint stops there).
+    """
+
+    def __init__(self, model: FetchModel, dt: float = 0.1):
+        self.model = model
+        self.dt = dt
+        self._base = np.zeros(3)
+        self._arm = np.zeros(NTHETA - 1)
+        self._saturated = False
+        self.saturations = 0
+
+    def reset(self, base: np.ndarray, arm: np.ndarray) -> RobotState:
+        self._base = check_array("base", base, (3,)).copy()
+        self._arm = check_array("arm", arm, (NTHETA - 1,)).copy()
+        self._saturated = False
+        self.saturations = 0
+        return self.state()
+
+    @property
+    def theta(self) -> np.ndarray:
+        return np.concatenate([[self._base[2]], self._arm])
+
+    def state(self) -> RobotState:
+        th = self.theta
+        ee = self.model.fk(th)
+        ee[:2] += self._base[:2]
+        return RobotState(self._base.copy(), th, ee, self._saturated)
+
+    def apply(self, u: np.ndarray) -> RobotState:
+        u = check_array("u", u, (NU,))
+        umax = self.model.limits.u_max
+        uc = np.clip(u, -umax, umax)
+        self._saturated = bool(np.any(uc != u))
+        self.saturations += int(self._saturated)
+        v, w = uc[0], uc[1]
+        x, y, phi = self._base
+        self._base = np.array([x + self.dt * v * np.cos(phi), y + self.dt * v * np.sin(phi), phi + self.dt * w])
+        th = np.concatenate([[0.0], self._arm + self.dt * uc[2:]])
+        th = self.model.clip_theta(th)
+        self._arm = th[1:]
+        return self.state()

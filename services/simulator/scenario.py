@@ -1,0 +1,93 @@
+"""Trajectories A and B and the human disturbance model, eq. (1).
+
+The paper does not give A and B (DESIGN decision 5): each is defined here by the human's
+*expected* handle path ``E[r(k)]`` (T, 6), k = 0..T-1, dt = 0.1 s, starting at the robot's
+initial end-effector pose so that ``e(0) = 0``. The nominal handed to the planner is
+``r~(k) = E[r(k)] - D alpha (k + 1)`` so that eq. (1) with mean drift lands on the design.
+
+* A: the pair walks forward 6 m with a lateral weave (+-0.35 m, period 25 s) and a gentle
+  height change (+-0.08 m, period 20 s).
+* B: the pair walks 2 m straight, turns left through 90 degrees on a 2.5 m radius, then walks on,
+  with a small weave of the handle height.
+Both start and end at rest (smooth speed ramps), orientation constant.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.common.errors import DarcValueError, check_array
+from services.planner.riccati import D_DEFAULT
+
+SCENARIOS = ("A", "B")
+
+
+def _ramp(t: np.ndarray, T: float, t_r: float = 4.0) -> np.ndarray:
+    """Arc-length fraction in [0, 1] with speed ramped up over t_r at the start and down at the end."""
+    v = np.clip(t / t_r, 0, 1) * np.clip((T - t) / t_r, 0, 1)
+    v = 0.5 - 0.5 * np.cos(np.pi * v)  # smooth
+    s = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * np.diff(t))])
+    return s / s[-1]
+
+
+def expected_path(name: str, start: np.ndarray, steps: int = 500, dt: float = 0.1) -> np.ndarray:
+    """E[r(k)] for k = 0..steps-1 of scenario ``name`` starting at pose ``start`` (6,)."""
+    start = check_array("start", start, (6,))
+    if name not in SCENARIOS:
+        raise DarcValueError(f"scenario: expected one of {SCENARIOS} but found {name!r}")
+    if steps < 2:
+        raise DarcValueError(f"steps: expected >= 2 but found {steps}")
+    T = (steps - 1) * dt
+    t = np.arange(steps) * dt
+    u = _ramp(t, T)
+    r = np.tile(start, (steps, 1))
+    if name == "A":
+        r[:, 0] += 6.0 * u
+        r[:, 1] += 0.35 * np.sin(2 * np.pi * t / 25.0) * np.sin(np.pi * u)
+        r[:, 2] += 0.08 * np.sin(2 * np.pi * t / 20.0)
+    else:
+        L1, Rr = 2.0, 2.5
+        arc = 0.5 * np.pi * Rr
+        total = L1 + arc + 2.0
+        sl = u * total
+        x = np.where(sl <= L1, sl, 0.0)
+        y = np.zeros_like(sl)
+        on_arc = (sl > L1) & (sl <= L1 + arc)
+        ang = (sl - L1) / Rr
+        x = np.where(on_arc, L1 + Rr * np.sin(ang), x)
+        y = np.where(on_arc, Rr * (1 - np.cos(ang)), y)
+        after = sl > L1 + arc
+        x = np.where(after, L1 + Rr, x)
+        y = np.where(after, Rr + (sl - L1 - arc), y)
+        r[:, 0] += x
+        r[:, 1] += y
+        r[:, 2] += 0.06 * np.sin(2 * np.pi * t / 15.0)
+    return r
+
+
+@dataclass
+class HumanModel:
+    """Eq. (1): ``r(k) = r~(k) + D sum_{tau <= k} omega(tau)``, ``omega ~ N(alpha, Sigma)``.
+
+    expected : (T, 6) designed mean path E[r(k)]; alpha : (3,), Sigma : (3, 3).
+    """
+
+    expected: np.ndarray
+    alpha: np.ndarray
+    Sigma: np.ndarray
+
+    @property
+    def nominal(self) -> np.ndarray:
+        """r~(k) = E[r(k)] - D alpha (k + 1) : (T, 6)."""
+        k1 = np.arange(1, len(self.expected) + 1)[:, None]
+        return self.expected - k1 * (D_DEFAULT @ self.alpha)[None, :]
+
+    def realise(self, rng: np.random.Generator) -> np.ndarray:
+        """One realised human path r(k) : (T, 6)."""
+        T = len(self.expected)
+        lam, V = np.linalg.eigh(self.Sigma)
+        L = V * np.sqrt(np.clip(lam, 0.0, None))  # L L' = Sigma, also for singular Sigma
+        w = self.alpha + rng.standard_normal((T, 3)) @ L.T
+        return self.nominal + np.cumsum(w, axis=0) @ D_DEFAULT.T

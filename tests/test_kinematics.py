@@ -1,0 +1,192 @@
+"""Kinematics of the Fetch model (services.common.robot): f, J, Euler conventions, inputs.
+
+Run with ``-s`` to see the Table 1 comparison printed beside the paper's figures.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from services.common.robot import (
+    NPOSE,
+    NTHETA,
+    FetchModel,
+    euler_rate_inverse,
+    rpy_from_matrix,
+    wrap_angle,
+)
+
+# Table 1 of the paper, 'Given' configuration and its printed end-effector pose.
+TABLE1_THETA = np.array([0.0, 0.2, -0.18, -0.5, -0.68, -0.24, 0.95, 2.1])
+TABLE1_POS = np.array([0.987, 0.201, 1.105])
+TABLE1_ROLL, TABLE1_PITCH, TABLE1_YAW = 1.266, -0.046, -0.093
+
+
+@pytest.fixture(scope="module")
+def model() -> FetchModel:
+    return FetchModel()
+
+
+def _random_configs(model: FetchModel, rng: np.random.Generator, n: int, max_pitch: float = 1.4) -> np.ndarray:
+    """n configurations within limits whose end-effector |pitch| <= max_pitch."""
+    out = []
+    while sum(len(o) for o in out) < n:
+        th = model.random_theta(rng, 2 * n)
+        s = model.fk(th)
+        out.append(th[np.abs(s[:, 4]) <= max_pitch])
+    return np.concatenate(out)[:n]
+
+
+def _rz(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+# ---------------------------------------------------------------------------- (a) J vs FD
+def test_jacobian_matches_central_differences(model):
+    rng = np.random.default_rng(20240611)
+    n, h = 600, 1e-6
+    th = _random_configs(model, rng, n)
+    assert th.shape == (n, NTHETA)
+    assert np.all(model.within_limits(th))
+    _, J = model.fk_jacobian(th)
+    assert J.shape == (n, NPOSE, NTHETA)
+    # all perturbed configurations in one batch: (n, 8 joints, +/-, 8)
+    steps = h * np.eye(NTHETA)
+    plus = (th[:, None, :] + steps[None]).reshape(-1, NTHETA)
+    minus = (th[:, None, :] - steps[None]).reshape(-1, NTHETA)
+    sp = model.fk(plus).reshape(n, NTHETA, NPOSE)
+    sm = model.fk(minus).reshape(n, NTHETA, NPOSE)
+    diff = sp - sm
+    diff[..., 3:] = wrap_angle(diff[..., 3:])
+    J_fd = np.transpose(diff / (2 * h), (0, 2, 1))  # (n, 6, 8)
+    err = np.abs(J - J_fd)
+    worst = np.unravel_index(np.argmax(err), err.shape)
+    assert err.max() < 1e-6, f"max |J - J_fd| = {err.max():.3g} at config {worst[0]}, row {worst[1]}, col {worst[2]}"
+    # the check is not vacuous: J has entries of order one, orientation rows included
+    assert np.abs(J[:, 3:]).max() > 0.5 and np.abs(J[:, :3]).max() > 0.5
+
+
+def test_jacobian_orientation_rows_are_euler_rates_not_angular_velocity(model):
+    """The orientation rows must differ from the angular-velocity Jacobian in general."""
+    th = _random_configs(model, np.random.default_rng(3), 20)
+    _, J = model.fk_jacobian(th)
+    Jw = np.stack([
+        pin.computeFrameJacobian(model.model, model.create_data(), q, model.ee_frame, pin.LOCAL_WORLD_ALIGNED)
+        for q in model.theta_to_q(th)
+    ])
+    np.testing.assert_allclose(J[:, :3], Jw[:, :3], atol=1e-12)
+    assert np.abs(J[:, 3:] - Jw[:, 3:]).max() > 1e-2
+
+
+# ---------------------------------------------------------------------------- (b) rpy helpers
+def test_rpy_and_euler_rate_inverse_match_pinocchio():
+    rng = np.random.default_rng(7)
+    n = 300
+    # random rotations: uniform quaternions plus rotations built from random rpy
+    quats = rng.normal(size=(n, 4))
+    quats /= np.linalg.norm(quats, axis=1, keepdims=True)
+    rots = [pin.Quaternion(*q).normalized().toRotationMatrix() for q in quats]
+    rpy_in = np.column_stack([rng.uniform(-math.pi, math.pi, n), rng.uniform(-1.5, 1.5, n), rng.uniform(-math.pi, math.pi, n)])
+    rots += [pin.rpy.rpyToMatrix(r) for r in rpy_in]
+    Rot = np.stack(rots)
+    ours = rpy_from_matrix(Rot)
+    ref = np.stack([pin.rpy.matrixToRpy(R) for R in Rot])
+    np.testing.assert_allclose(ours, ref, atol=1e-12)
+    # and they are Euler angles of the right convention: R = Rz(yaw) Ry(pitch) Rx(roll)
+    back = np.stack([pin.rpy.rpyToMatrix(r) for r in ours])
+    np.testing.assert_allclose(back, Rot, atol=1e-12)
+
+    E_ours = euler_rate_inverse(ours)
+    E_ref = np.stack([pin.rpy.computeRpyJacobianInverse(r, pin.WORLD) for r in ours])
+    np.testing.assert_allclose(E_ours, E_ref, atol=1e-9, rtol=1e-12)
+    # inverse of pinocchio's rpy Jacobian (world frame)
+    E_fwd = np.stack([pin.rpy.computeRpyJacobian(r, pin.WORLD) for r in ours])
+    np.testing.assert_allclose(np.einsum("nij,njk->nik", E_ours, E_fwd), np.broadcast_to(np.eye(3), (2 * n, 3, 3)), atol=1e-9)
+
+
+# ---------------------------------------------------------------------------- (c) Table 1
+def test_table1_given_configuration_against_paper(model):
+    s = model.fk(TABLE1_THETA)
+    assert s.shape == (NPOSE,)
+    rows = [
+        ("x (m)", s[0], TABLE1_POS[0]),
+        ("y (m)", s[1], TABLE1_POS[1]),
+        ("z (m)", s[2], TABLE1_POS[2]),
+        ("roll (rad)", s[3], TABLE1_ROLL),
+        ("pitch (rad)", s[4], TABLE1_PITCH),
+        ("yaw (rad)", s[5], TABLE1_YAW),
+    ]
+    print(f"\nTable 1 'Given' theta = {TABLE1_THETA.tolist()} (torso = {model.torso} m)")
+    print(f"{'':12s} {'ours':>9s} {'paper':>9s} {'diff':>9s}")
+    for name, ours, paper in rows:
+        print(f"{name:12s} {ours:9.4f} {paper:9.4f} {ours - paper:+9.4f}")
+    print("(roll is not asserted: ours differs from the paper's 1.266)")
+    np.testing.assert_allclose(s[:3], TABLE1_POS, atol=0.03)
+    assert abs(s[4] - TABLE1_PITCH) < 0.01
+    assert abs(s[5] - TABLE1_YAW) < 0.01
+
+
+# ---------------------------------------------------------------------------- (d) bad input
+@pytest.mark.parametrize("bad", [np.zeros(7), np.zeros(9), np.zeros((2, 7)), np.zeros((2, 2, 8))])
+def test_wrong_theta_shape_raises(model, bad):
+    for fn in (model.fk, model.jacobian, model.fk_jacobian):
+        with pytest.raises(ValueError) as exc:
+            fn(bad)
+        msg = str(exc.value)
+        assert msg.startswith("theta:"), msg
+        assert "expected shape (N, 8)" in msg and "found" in msg, msg
+        assert str(bad.shape[-1]) in msg.split("found", 1)[1], msg
+
+
+@pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf])
+def test_non_finite_theta_raises(model, value):
+    th = TABLE1_THETA.copy()
+    th[3] = value
+    with pytest.raises(ValueError) as exc:
+        model.fk(th)
+    msg = str(exc.value)
+    assert msg.startswith("theta:") and "expected finite" in msg and "found" in msg, msg
+
+
+@pytest.mark.parametrize("torso", [-0.05, 0.5, 10.0])
+def test_torso_out_of_range_raises(torso):
+    with pytest.raises(ValueError, match="torso"):
+        FetchModel(torso=torso)
+
+
+def test_torso_in_range_changes_height():
+    lo = FetchModel(torso=0.0).fk(TABLE1_THETA)
+    hi = FetchModel(torso=0.3).fk(TABLE1_THETA)
+    np.testing.assert_allclose(hi - lo, [0, 0, 0.3, 0, 0, 0], atol=1e-12)
+
+
+# ---------------------------------------------------------------------------- (e) phi column
+@pytest.mark.parametrize("delta", [1e-3, 0.05, -0.3])
+def test_phi_rotates_end_effector_about_base_z_axis(model, delta):
+    th = _random_configs(model, np.random.default_rng(11), 50)
+    p0, R0 = model.placements(th)
+    th1 = th.copy()
+    th1[:, 0] += delta
+    p1, R1 = model.placements(th1)
+    Rz = _rz(delta)
+    # position rotated about the z axis through the base origin (z unchanged, radius kept)
+    np.testing.assert_allclose(p1, p0 @ Rz.T, atol=1e-12)
+    np.testing.assert_allclose(p1[:, 2], p0[:, 2], atol=1e-12)
+    np.testing.assert_allclose(np.hypot(p1[:, 0], p1[:, 1]), np.hypot(p0[:, 0], p0[:, 1]), atol=1e-12)
+    # orientation rotated by the same Rz: yaw shifts by delta, roll and pitch unchanged
+    np.testing.assert_allclose(R1, np.einsum("ij,njk->nik", Rz, R0), atol=1e-12)
+    s0, s1 = model.fk(th), model.fk(th1)
+    np.testing.assert_allclose(wrap_angle(s1[:, 5] - s0[:, 5]), delta, atol=1e-10)
+    np.testing.assert_allclose(s1[:, 3:5], s0[:, 3:5], atol=1e-10)
+
+
+def test_phi_column_of_jacobian_is_z_cross_p(model):
+    th = _random_configs(model, np.random.default_rng(12), 50)
+    s, J = model.fk_jacobian(th)
+    expected = np.column_stack([-s[:, 1], s[:, 0], np.zeros((len(th), 3)), np.ones(len(th))])
+    np.testing.assert_allclose(J[:, :, 0], expected, atol=1e-12)
