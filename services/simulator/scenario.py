@@ -32,21 +32,29 @@ def _ramp(t: np.ndarray, T: float, t_r: float = 4.0) -> np.ndarray:
     return s / s[-1]
 
 
-def expected_path(name: str, start: np.ndarray, steps: int = 500, dt: float = 0.1) -> np.ndarray:
-    """E[r(k)] for k = 0..steps-1 of scenario ``name`` starting at pose ``start`` (6,)."""
+DESIGN_WAYPOINTS = 500
+"""Each scenario is designed over 500 waypoints (50 s at dt = 0.1 s)."""
+
+
+def expected_path(name: str, start: np.ndarray, steps: int = DESIGN_WAYPOINTS, dt: float = 0.1) -> np.ndarray:
+    """E[r(k)] for k = 0..steps-1 of scenario ``name`` starting at pose ``start`` (6,).
+
+    The path is designed over :data:`DESIGN_WAYPOINTS` waypoints; a shorter episode sees its
+    beginning, a longer one holds the final pose after the end.
+    """
     start = check_array("start", start, (6,))
     if name not in SCENARIOS:
         raise DarcValueError(f"scenario: expected one of {SCENARIOS} but found {name!r}")
     if steps < 2:
         raise DarcValueError(f"steps: expected >= 2 but found {steps}")
-    T = (steps - 1) * dt
-    t = np.arange(steps) * dt
-    u = _ramp(t, T)
+    T = (DESIGN_WAYPOINTS - 1) * dt
+    t = np.minimum(np.arange(steps), DESIGN_WAYPOINTS - 1) * dt
+    u = np.interp(t, np.arange(DESIGN_WAYPOINTS) * dt, _ramp(np.arange(DESIGN_WAYPOINTS) * dt, T))
     r = np.tile(start, (steps, 1))
     if name == "A":
         r[:, 0] += 6.0 * u
         r[:, 1] += 0.35 * np.sin(2 * np.pi * t / 25.0) * np.sin(np.pi * u)
-        r[:, 2] += 0.08 * np.sin(2 * np.pi * t / 20.0)
+        r[:, 2] += 0.08 * np.sin(2 * np.pi * t / 20.0) * np.sin(np.pi * u)
     else:
         L1, Rr = 2.0, 2.5
         arc = 0.5 * np.pi * Rr
@@ -63,7 +71,7 @@ def expected_path(name: str, start: np.ndarray, steps: int = 500, dt: float = 0.
         y = np.where(after, Rr + (sl - L1 - arc), y)
         r[:, 0] += x
         r[:, 1] += y
-        r[:, 2] += 0.06 * np.sin(2 * np.pi * t / 15.0)
+        r[:, 2] += 0.06 * np.sin(2 * np.pi * t / 15.0) * np.sin(np.pi * u)
     return r
 
 
