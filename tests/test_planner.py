@@ -169,3 +169,19 @@ def test_bad_plan_input_names_argument(model):
         pl.plan(THETA0, np.zeros(2), good, candidates=np.zeros((3, 7)))
     with pytest.raises(ValueError, match="base_xy"):
         pl.plan(THETA0, np.zeros(3), good)
+
+
+def test_fused_evaluation_equals_step_by_step(model):
+    """The compiled path (Euler rates, B, e0, c(H), Riccati in one numba call) equals the
+    numpy path built from FetchModel.fk_jacobian, input_matrix, pose_error, terminal_cost."""
+    rng = np.random.default_rng(11)
+    win = window(model, 5, rng)
+    cand = THETA0[None] + rng.normal(0, 0.4, (30, 8))
+    cand[3, 0] += 3.5  # heading change beyond pi: wrapped
+    base = np.array([0.7, -1.1])
+    a = Planner(PlannerConfig(H=5, evaluator="compiled"), model=model).evaluate(cand, THETA0, base, win)
+    b = Planner(PlannerConfig(H=5, evaluator="numpy"), model=model).evaluate(cand, THETA0, base, win)
+    assert np.allclose(a.B, b.B, rtol=0, atol=1e-12)
+    assert np.allclose(a.e0, b.e0, rtol=0, atol=1e-12)
+    assert np.allclose(a.cH, b.cH, rtol=1e-12, atol=0)
+    assert np.allclose(a.J_star, b.J_star, rtol=1e-9, atol=0)

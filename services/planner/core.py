@@ -25,6 +25,7 @@ from services.common.errors import DarcValueError, check_array
 from services.common.robot import NPOSE, NTHETA, NU, FetchModel, wrap_angle
 from services.planner import riccati
 from services.planner.candidates import CandidateGenerator, NullSpaceGenerator
+from services.planner.fast import FusedEvaluator
 from services.planner.riccati import CostWeights, Disturbance
 
 
@@ -190,9 +191,9 @@ class Planner:
         self.dist = self.dist_true if self.method.human_uncertainty else Disturbance.none()
         self._Rinv = np.linalg.inv(self.weights.R)
         self._evaluate = riccati.EVALUATORS[config.evaluator]
+        self._DSD = np.ascontiguousarray(self.dist.D @ self.dist.Sigma @ self.dist.D.T)
+        self._fused = FusedEvaluator(self.model) if config.evaluator == "compiled" else None
         self.step = 0
-        if config.evaluator == "compiled":
-            riccati.warm_up()
 
     def reset(self, seed: int | None = None) -> None:
         self.step = 0
@@ -207,6 +208,12 @@ class Planner:
         with J* : (N,) and the per-candidate B : (N, 6, 9), e0 : (N, 6), cH : (N,), d : (H, 6).
         """
         cfg = self.config
+        if self._fused is not None:
+            d = riccati.increments(r_window, self.dist)
+            J_star, B, e0, cH = self._fused(np.ascontiguousarray(cand, dtype=float), theta0, base_xy,
+                                            r_window[0], d, cfg.dt, cfg.kappa, cfg.w_theta,
+                                            self._Rinv, self.weights.Q, self._DSD)
+            return Evaluation(J_star, int(np.argmin(J_star)), B, e0, d, cH)
         s, J = self.model.fk_jacobian(cand)
         B = riccati.input_matrix(cand[:, 0], J, cfg.dt)
         s[:, :2] += base_xy

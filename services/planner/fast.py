@@ -1,0 +1,122 @@
+"""Fused, compiled evaluation of a whole candidate set (steps 4-10 of Algorithm 1).
+
+Pinocchio computes every candidate's frame Jacobian and placement (one call each); one numba
+call then does the rest without leaving compiled code: ZYX Euler angles and Euler-rate rows
+(DESIGN decision 2), ``B(theta_bar)`` (eq. (4)), ``e0``, the terminal cost ``c(H)`` and the
+Riccati recursion of :func:`services.planner.riccati._kernel`. Equal to the step-by-step path
+(:meth:`services.planner.core.Planner.evaluate` with ``evaluator="numpy"``) to 1e-9 (tests).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pinocchio as pin
+from numba import njit
+
+from services.common.robot import NPOSE, NTHETA, NU, FetchModel
+from services.planner.riccati import _kernel
+
+TWO_PI = 2.0 * math.pi
+
+
+@njit(cache=True, nogil=True)
+def _wrap(a):  # pragma: no cover - compiled
+    w = a - TWO_PI * math.floor((a + math.pi) / TWO_PI)
+    return math.pi if w == -math.pi else w
+
+
+@njit(cache=True, nogil=True)
+def _theta_to_q(theta, idx_q, nq_j, q_out):  # pragma: no cover - compiled
+    for n in range(theta.shape[0]):
+        for i in range(idx_q.shape[0]):
+            if nq_j[i] == 1:
+                q_out[n, idx_q[i]] = theta[n, i]
+            else:
+                q_out[n, idx_q[i]] = math.cos(theta[n, i])
+                q_out[n, idx_q[i] + 1] = math.sin(theta[n, i])
+
+
+@njit(cache=True, nogil=True)
+def _fused(Hom, Jw, cand, theta0, base_xy, r0, d, lower, upper, cont, dt, kappa, w_theta,
+           Rinv, Q, DSD, B, e0, cH, J_out, P0, q0):  # pragma: no cover - compiled
+    N = cand.shape[0]
+    for n in range(N):
+        R = Hom[n]
+        roll = math.atan2(R[2, 1], R[2, 2])
+        pitch = math.atan2(-R[2, 0], math.hypot(R[0, 0], R[1, 0]))
+        yaw = math.atan2(R[1, 0], R[0, 0])
+        cp, sp, cy, sy = math.cos(pitch), math.sin(pitch), math.cos(yaw), math.sin(yaw)
+        # B = dt [[cos phi, sin phi, 0...]' | J], J rows 3..5 = E^-1 J_w
+        for i in range(6):
+            B[n, i, 0] = 0.0
+        B[n, 0, 0] = dt * math.cos(cand[n, 0])
+        B[n, 1, 0] = dt * math.sin(cand[n, 0])
+        for j in range(NTHETA):
+            wx, wy, wz = Jw[n, 3, j], Jw[n, 4, j], Jw[n, 5, j]
+            B[n, 0, j + 1] = dt * Jw[n, 0, j]
+            B[n, 1, j + 1] = dt * Jw[n, 1, j]
+            B[n, 2, j + 1] = dt * Jw[n, 2, j]
+            t = (cy * wx + sy * wy) / cp
+            B[n, 3, j + 1] = dt * t
+            B[n, 4, j + 1] = dt * (-sy * wx + cy * wy)
+            B[n, 5, j + 1] = dt * (wz + sp * t)
+        e0[n, 0] = R[0, 3] + base_xy[0] - r0[0]
+        e0[n, 1] = R[1, 3] + base_xy[1] - r0[1]
+        e0[n, 2] = R[2, 3] - r0[2]
+        e0[n, 3] = _wrap(roll - r0[3])
+        e0[n, 4] = _wrap(pitch - r0[4])
+        e0[n, 5] = _wrap(yaw - r0[5])
+        # c(H) = kappa |theta_bar - theta0|^2 + w_theta exp(-|theta_lim - theta_bar|^2)
+        sq = 0.0
+        dist2 = 0.0
+        for i in range(NTHETA):
+            delta = cand[n, i] - theta0[i]
+            x = cand[n, i]
+            if cont[i]:
+                delta = _wrap(delta)
+                x = _wrap(x)
+            if i == 0:
+                x = delta
+            sq += delta * delta
+            dl = min(x - lower[i], upper[i] - x)
+            dist2 += dl * dl
+        cH[n] = kappa * sq + w_theta * math.exp(-dist2)
+    _kernel(B, Rinv, Q, d, DSD, e0, cH, J_out, P0, q0)
+
+
+class FusedEvaluator:
+    """Evaluate candidate sets for one model; holds one Pinocchio ``Data`` (one per worker)."""
+
+    def __init__(self, model: FetchModel):
+        self.fm = model
+        self.data = model.create_data()
+        lim = model.limits
+        self._lower = np.ascontiguousarray(lim.lower)
+        self._upper = np.ascontiguousarray(lim.upper)
+        self._cont = np.ascontiguousarray(lim.continuous)
+        self._idx_q = np.ascontiguousarray(model._idx_q)
+        self._nq_j = np.ascontiguousarray(model._nq_j)
+
+    def __call__(self, cand, theta0, base_xy, r0, d, dt, kappa, w_theta, Rinv, Q, DSD):
+        """cand : (N, 8) checked, finite -> (J* (N,), B (N, 6, 9), e0 (N, 6), cH (N,))."""
+        N = cand.shape[0]
+        m = self.fm.model
+        q = np.empty((N, m.nq))
+        _theta_to_q(cand, self._idx_q, self._nq_j, q)
+        Jw = np.empty((N, 6, NTHETA))
+        Hom = np.empty((N, 4, 4))
+        cfj, ufp, data, fid, lwa = pin.computeFrameJacobian, pin.updateFramePlacement, self.data, self.fm.ee_frame, pin.LOCAL_WORLD_ALIGNED
+        for n in range(N):
+            Jw[n] = cfj(m, data, q[n], fid, lwa)
+            Hom[n] = ufp(m, data, fid).homogeneous
+        B = np.empty((N, NPOSE, NU))
+        e0 = np.empty((N, NPOSE))
+        cH = np.empty(N)
+        J = np.empty(N)
+        P0 = np.empty((N, NPOSE, NPOSE))
+        q0 = np.empty((N, NPOSE))
+        _fused(Hom, Jw, cand, theta0, base_xy, r0, d, self._lower, self._upper, self._cont,
+               float(dt), float(kappa), float(w_theta), Rinv, Q, DSD, B, e0, cH, J, P0, q0)
+        return J, B, e0, cH
