@@ -139,8 +139,8 @@ def test_wrong_theta_shape_raises(model, bad):
             fn(bad)
         msg = str(exc.value)
         assert msg.startswith("theta:"), msg
-        assert "expected shape (N, 8)" in msg and "found" in msg, msg
-        assert str(bad.shape[-1]) in msg.split("found", 1)[1], msg
+        expected = "expected shape (8,)" if bad.ndim == 1 else "expected shape (N, 8)"
+        assert expected in msg and f"but found {bad.shape}" in msg, msg
 
 
 @pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf])

@@ -185,3 +185,24 @@ def test_fused_evaluation_equals_step_by_step(model):
     assert np.allclose(a.e0, b.e0, rtol=0, atol=1e-12)
     assert np.allclose(a.cH, b.cH, rtol=1e-12, atol=0)
     assert np.allclose(a.J_star, b.J_star, rtol=1e-9, atol=0)
+
+
+def test_qp_solver_respects_velocity_limits_in_the_loop(model):
+    """solver='qp': the chosen candidate's u(0:H-1) from the CasADi QP stays within u_max, and
+    equals the closed form when the limits are far away."""
+    from services.simulator.episode import EpisodeConfig, run_episode
+
+    rng = np.random.default_rng(9)
+    win = window(model, 8, rng, scale=0.05)
+    win[0] = model.fk(THETA0) + np.array([0.4, -0.4, 0.3, 0, 0, 0])  # large error: limits bind
+    qp = Planner(PlannerConfig(method="NPO-HU", solver="qp"), model=model).plan(THETA0, np.zeros(2), win)
+    cf = Planner(PlannerConfig(method="NPO-HU"), model=model).plan(THETA0, np.zeros(2), win)
+    assert np.any(np.abs(cf.u_seq) > model.limits.u_max)  # the closed form exceeds the limits
+    assert np.all(np.abs(qp.u_seq) <= model.limits.u_max + 1e-8)
+    small = window(model, 8, rng, scale=1e-4)
+    small[0] = model.fk(THETA0)
+    a = Planner(PlannerConfig(method="NPO-HU", solver="qp"), model=model).plan(THETA0, np.zeros(2), small)
+    b = Planner(PlannerConfig(method="NPO-HU"), model=model).plan(THETA0, np.zeros(2), small)
+    assert np.allclose(a.u_seq, b.u_seq, atol=1e-6)
+    res = run_episode(EpisodeConfig(steps=30, planner=PlannerConfig(method="NPO-HU", solver="qp")), model)
+    assert res.exceeded == 0 and res.tracking_error < 0.05

@@ -67,12 +67,12 @@ def _decoupled(rng, H):
 def test_increments_by_hand():
     rng = np.random.default_rng(0)
     r = rng.normal(scale=0.3, size=(4, NPOSE))
-    r[1, 5], r[2, 5] = 3.1, -3.1  # yaw crosses +-pi: the raw difference 6.2 wraps to 6.2 - 2 pi
+    r[:, 5] = [3.0, 3.1, -3.1, -3.0]  # yaw crosses +-pi between k = 1 and 2: 6.2 wraps to 6.2 - 2 pi
     dist = rc.Disturbance(alpha=np.array([0.1, -0.2, 0.3]), Sigma=np.zeros((3, 3)))
     d = rc.increments(r, dist)
     assert d.shape == (3, NPOSE)
     expect = r[:-1] - r[1:]
-    expect[1, 5] = 6.2 - 2 * np.pi
+    expect[:, 5] = [-0.1, 6.2 - 2 * np.pi, -0.1]
     expect[:, :3] -= [0.1, -0.2, 0.3]
     np.testing.assert_allclose(d, expect, atol=1e-12)
 
@@ -327,9 +327,9 @@ def test_qp_with_inactive_limits_equals_closed_form(fetch):
     # the robot's own limits, loosened 100x in velocity, are inactive too for this small error
     sol2 = solve_constrained(B, d, e0, weights, dist, u_max=100 * fetch.limits.u_max, theta_bar=th, limits=fetch.limits)
     assert np.abs(ref.u).max() < 100 * fetch.limits.u_max.min()
-    if fetch.within_limits(joint_path(th, ref.u)).all():
-        assert not sol2.active
-        np.testing.assert_allclose(sol2.u, ref.u, atol=1e-6)
+    assert fetch.within_limits(joint_path(th, ref.u)).all()  # the closed form stays within joint limits
+    assert sol2.status == "optimal" and not sol2.active
+    np.testing.assert_allclose(sol2.u, ref.u, atol=1e-6)
 
 
 def _kkt_box(B, d, e0, weights, dist, u, ub, h=1e-4):

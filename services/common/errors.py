@@ -26,7 +26,7 @@ def check_array(
     ``name`` with the expected and the found shape, or the first non-finite entry.
     """
     try:
-        arr = np.asarray(value, dtype=float)
+        arr = np.array(value, dtype=float)  # a copy: callers may keep and mutate theirs
     except (TypeError, ValueError) as exc:
         raise DarcValueError(f"{name}: expected a numeric array but found {type(value).__name__} ({exc})") from None
     exp = tuple(shape)

@@ -174,8 +174,9 @@ class FetchModel:
     def _check_theta(self, theta) -> tuple[np.ndarray, bool]:
         arr = np.asarray(theta, dtype=float)
         single = arr.ndim == 1
-        arr = check_array("theta", np.atleast_2d(arr), (None, NTHETA))
-        return arr, single
+        if single:
+            return check_array("theta", arr, (NTHETA,))[None], True
+        return check_array("theta", arr, (None, NTHETA)), False
 
     # ------------------------------------------------------------------ kinematics
     def placements(self, theta: np.ndarray, data: pin.Data | None = None):

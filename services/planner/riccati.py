@@ -50,7 +50,7 @@ D_DEFAULT = np.vstack([np.eye(3), np.zeros((3, 3))])
 
 
 # ---------------------------------------------------------------------------- inputs
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class CostWeights:
     """Weights of problem (5), validated.
 
@@ -83,7 +83,7 @@ class CostWeights:
         return cls(Q=q * np.eye(NPOSE), R=np.eye(NU), kappa=1.0, w_theta=1.0)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Disturbance:
     """Human disturbance ``omega ~ N(alpha, Sigma)`` per step, mapped by D (6, 3)."""
 
@@ -380,6 +380,8 @@ def evaluate_compiled(B, d, e0, weights: CostWeights, dist: Disturbance, cH=0.0,
     N = B.shape[0]
     if Rinv is None:
         Rinv = np.linalg.inv(weights.R)
+    else:
+        Rinv = check_array("Rinv", Rinv, (NU, NU))
     DSD = dist.D @ dist.Sigma @ dist.D.T
     J = np.empty(N)
     P0 = np.empty((N, NPOSE, NPOSE))
