@@ -643,3 +643,20 @@ def test_bad_r_tilde(r):
     _assert_names(exc, "r_tilde")
     if r.ndim == 2 and r.shape[1] == NPOSE:
         assert "H >= 1" in str(exc.value)
+
+
+@pytest.mark.parametrize("H", [1, 3, 8, 24])
+def test_compiled_rollout_equals_reference(H):
+    from services.planner.riccati import rollout_compiled
+
+    rng = np.random.default_rng(100 + H)
+    B = rng.normal(0, 0.1, (6, 9))
+    d = rng.normal(0, 0.02, (H, 6))
+    e0 = rng.normal(0, 0.05, 6)
+    A = rng.normal(size=(9, 9))
+    w = rc.CostWeights(Q=np.diag(rng.uniform(100, 2000, 6)), R=A @ A.T + np.eye(9))
+    dist = rc.Disturbance(alpha=rng.normal(0, 0.005, 3), Sigma=np.diag(rng.uniform(0, 1e-4, 3)))
+    ref = rc.solve_reference(B, d, e0, w, dist, 0.0)
+    u, e = rollout_compiled(B, d, e0, w)
+    np.testing.assert_allclose(u, ref.u, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(e, ref.e, rtol=1e-9, atol=1e-12)

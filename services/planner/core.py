@@ -259,8 +259,10 @@ class Planner:
         J_star, B, e0, d, cH, idx = ev.J_star, ev.B, ev.e0, ev.d, ev.cH, ev.index
         t2 = time.perf_counter()
         theta_bar = cand[idx].copy()
-        sol = riccati.solve_reference(B[idx], d, e0[idx], self.weights, self.dist, float(cH[idx]))
-        u_seq = sol.u
+        if self._fused is not None:
+            u_seq, _ = riccati.rollout_compiled(B[idx], d, e0[idx], self.weights, Rinv=self._Rinv)
+        else:
+            u_seq = riccati.solve_reference(B[idx], d, e0[idx], self.weights, self.dist, float(cH[idx])).u
         if cfg.solver == "qp":
             from services.planner.constrained import solve_constrained
 

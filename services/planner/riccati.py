@@ -263,6 +263,113 @@ def evaluate_numpy(B, d, e0, weights: CostWeights, dist: Disturbance, cH=0.0) ->
 
 
 @njit(cache=True, nogil=True)
+def _gauss_jordan(A):  # pragma: no cover - compiled
+    """In place: A = [S | X] (6, 6 + m) -> [I | S^-1 X], partial pivoting."""
+    n, w = 6, A.shape[1]
+    for col in range(n):
+        piv = col
+        best = abs(A[col, col])
+        for r in range(col + 1, n):
+            if abs(A[r, col]) > best:
+                best = abs(A[r, col])
+                piv = r
+        if piv != col:
+            for j in range(w):
+                t = A[col, j]
+                A[col, j] = A[piv, j]
+                A[piv, j] = t
+        inv = 1.0 / A[col, col]
+        for j in range(col, w):
+            A[col, j] *= inv
+        for r in range(n):
+            if r != col:
+                f = A[r, col]
+                if f != 0.0:
+                    for j in range(col, w):
+                        A[r, j] -= f * A[col, j]
+
+
+@njit(cache=True, nogil=True)
+def _rollout(B, Rinv, Q, d, e0, u_out, e_out):  # pragma: no cover - compiled
+    """u*(0:H-1) of eq. (9) along the expected path for one candidate.
+
+    B (6, 9), Rinv (9, 9), Q (6, 6), d (H, 6), e0 (6,) -> u_out (H, 9), e_out (H+1, 6).
+    Backward: P(k) = Q + (I + P G)^-1 P, q(k) = (I + P G)^-1 (P d + q); forward:
+    u*(k) = -R^-1 B' (I + P G)^-1 (P (e + d) + q) with P, q at k+1 (push-through of M^-1 B').
+    """
+    H = d.shape[0]
+    G = np.zeros((6, 6))
+    BRi = np.zeros((6, 9))
+    for i in range(6):
+        for j in range(9):
+            for l in range(9):
+                BRi[i, j] += B[i, l] * Rinv[l, j]
+    for i in range(6):
+        for j in range(6):
+            for l in range(9):
+                G[i, j] += BRi[i, l] * B[j, l]
+    P = np.empty((H + 1, 6, 6))
+    q = np.zeros((H + 1, 6))
+    P[H] = Q
+    A = np.empty((6, 13))
+    for k in range(H - 1, -1, -1):
+        Pn = P[k + 1]
+        for i in range(6):
+            s = 0.0
+            for j in range(6):
+                s += Pn[i, j] * d[k, j]
+                acc = 0.0
+                for l in range(6):
+                    acc += Pn[i, l] * G[l, j]
+                A[i, j] = acc + (1.0 if i == j else 0.0)
+                A[i, 6 + j] = Pn[i, j]
+            A[i, 12] = s + q[k + 1, i]
+        _gauss_jordan(A)
+        for i in range(6):
+            q[k, i] = A[i, 12]
+            for j in range(6):
+                P[k, i, j] = Q[i, j] + 0.5 * (A[i, 6 + j] + A[j, 6 + i])
+    A7 = np.empty((6, 7))
+    e_out[0] = e0
+    for k in range(H):
+        Pn = P[k + 1]
+        for i in range(6):
+            s = 0.0
+            for j in range(6):
+                s += Pn[i, j] * (e_out[k, j] + d[k, j])
+                acc = 0.0
+                for l in range(6):
+                    acc += Pn[i, l] * G[l, j]
+                A7[i, j] = acc + (1.0 if i == j else 0.0)
+            A7[i, 6] = s + q[k + 1, i]
+        _gauss_jordan(A7)
+        for j in range(9):
+            s = 0.0
+            for i in range(6):
+                s += BRi[i, j] * A7[i, 6]
+            u_out[k, j] = -s
+        for i in range(6):
+            s = e_out[k, i] + d[k, i]
+            for j in range(9):
+                s += B[i, j] * u_out[k, j]
+            e_out[k + 1, i] = s
+
+
+def rollout_compiled(B, d, e0, weights: CostWeights, Rinv=None):
+    """Compiled u*(0:H-1) and expected error path for one candidate (equals
+    :func:`solve_reference` ``.u`` and ``.e``). B (6, 9), d (H, 6), e0 (6,) -> (u (H, 9), e (H+1, 6))."""
+    B = check_array("B", B, (NPOSE, NU))
+    d = np.ascontiguousarray(check_array("d", d, (None, NPOSE)))
+    e0 = check_array("e0", e0, (NPOSE,))
+    H = check_horizon(d.shape[0])
+    Rinv = np.linalg.inv(weights.R) if Rinv is None else check_array("Rinv", Rinv, (NU, NU))
+    u = np.empty((H, NU))
+    e = np.empty((H + 1, NPOSE))
+    _rollout(B, np.ascontiguousarray(Rinv), np.ascontiguousarray(weights.Q), d, e0, u, e)
+    return u, e
+
+
+@njit(cache=True, nogil=True)
 def _kernel(B, Rinv, Q, d, DSD, e0, cH, J_out, P0_out, q0_out):  # pragma: no cover - compiled
     N = B.shape[0]
     H = d.shape[0]
@@ -316,28 +423,7 @@ def _kernel(B, Rinv, Q, d, DSD, e0, cH, J_out, P0_out, q0_out):  # pragma: no co
                     A[i, j] = s + (1.0 if i == j else 0.0)
                     A[i, 6 + j] = P[i, j]
                 A[i, 12] = v[i]
-            # Gaussian elimination with partial pivoting -> [I | (I+PG)^-1 P | (I+PG)^-1 v]
-            for col in range(6):
-                piv = col
-                best = abs(A[col, col])
-                for r in range(col + 1, 6):
-                    if abs(A[r, col]) > best:
-                        best = abs(A[r, col])
-                        piv = r
-                if piv != col:
-                    for j in range(13):
-                        t = A[col, j]
-                        A[col, j] = A[piv, j]
-                        A[piv, j] = t
-                inv = 1.0 / A[col, col]
-                for j in range(col, 13):
-                    A[col, j] *= inv
-                for r in range(6):
-                    if r != col:
-                        f = A[r, col]
-                        if f != 0.0:
-                            for j in range(col, 13):
-                                A[r, j] -= f * A[col, j]
+            _gauss_jordan(A)  # -> [I | (I+PG)^-1 P | (I+PG)^-1 v]
             # v' W v = (G v)' (I + P G)^-1 v
             vWv = 0.0
             for i in range(6):
