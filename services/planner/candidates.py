@@ -1,7 +1,9 @@
 """Candidate joint configurations for pose optimisation (the set Theta of Algorithm 1).
 
 Every generator answers ``generate(theta0, K, rng) -> CandidateSet``: K configurations
-near ``theta0`` that (nearly) keep the current end-effector pose ``f(theta0)``.
+near ``theta0`` that (nearly) keep the current end-effector pose ``f(theta0)``. ``rng`` is an
+integer seed or a ``numpy.random.Generator`` (anything ``numpy.random.default_rng`` takes);
+the planner passes an integer so a remote sampler can reproduce the draw.
 
 :class:`NullSpaceGenerator` is the stand-in used until the CVAE sampler lands, and stays as a
 baseline: a random step in the null space of ``J(theta0)``, then batched damped
@@ -31,7 +33,7 @@ class CandidateSet(NamedTuple):
 
 
 class CandidateGenerator(Protocol):
-    def generate(self, theta0: np.ndarray, K: int, rng: np.random.Generator) -> CandidateSet: ...
+    def generate(self, theta0: np.ndarray, K: int, rng: int | np.random.Generator) -> CandidateSet: ...
 
 
 def dls_refine(model: FetchModel, theta: np.ndarray, s_target: np.ndarray, iters: int = 4,
@@ -72,7 +74,8 @@ class NullSpaceGenerator:
     iters: int = 4
     tol: float = 1e-4
 
-    def generate(self, theta0: np.ndarray, K: int, rng: np.random.Generator) -> CandidateSet:
+    def generate(self, theta0: np.ndarray, K: int, rng: int | np.random.Generator) -> CandidateSet:
+        rng = np.random.default_rng(rng)
         theta0 = check_array("theta0", theta0, (NTHETA,))
         if not isinstance(K, (int, np.integer)) or K < 1:
             raise DarcValueError(f"K: expected an integer >= 1 but found {K!r}")

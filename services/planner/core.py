@@ -175,9 +175,19 @@ def terminal_cost(theta_bar: np.ndarray, theta0: np.ndarray, model: FetchModel, 
     return kappa * np.sum(delta**2, axis=1) + w_theta * np.exp(-np.sum(dist**2, axis=1))
 
 
+def candidate_seed(seed: int, step: int) -> int:
+    """The integer seed of step ``step``'s candidate draw in an episode seeded ``seed``.
+
+    In process and over the services (where it travels in ``candidate_request.seed``) the same
+    seed gives the same candidates, which makes the two runs equal step for step.
+    """
+    return int(np.random.SeedSequence([int(seed), int(step)]).generate_state(1, dtype=np.uint32)[0])
+
+
 class Planner:
     """Algorithm 1 over a candidate generator. Stateless apart from the step counter used by
-    periodic pose optimisation (``pPO``) and a random generator for candidate draws."""
+    periodic pose optimisation (``pPO``) and the episode seed from which each step's candidate
+    draw is seeded (:func:`candidate_seed`)."""
 
     def __init__(self, config: PlannerConfig, model: FetchModel | None = None,
                  generator: CandidateGenerator | None = None, seed: int = 0):
@@ -185,7 +195,7 @@ class Planner:
         self.method = get_method(config.method)
         self.model = model or FetchModel()
         self.generator = generator or NullSpaceGenerator(self.model)
-        self.rng = np.random.default_rng(seed)
+        self.seed = int(seed)
         self.weights = config.weights()
         self.dist_true = config.disturbance()
         self.dist = self.dist_true if self.method.human_uncertainty else Disturbance.none()
@@ -198,7 +208,7 @@ class Planner:
     def reset(self, seed: int | None = None) -> None:
         self.step = 0
         if seed is not None:
-            self.rng = np.random.default_rng(seed)
+            self.seed = int(seed)
 
     def evaluate(self, cand: np.ndarray, theta0: np.ndarray, base_xy: np.ndarray,
                  r_window: np.ndarray) -> "Evaluation":
@@ -248,7 +258,7 @@ class Planner:
                 raise DarcValueError("candidates: expected at least one row but found shape (0, 8)")
             do_po = True
         elif do_po:
-            cs = self.generator.generate(theta0, meth.n_candidates, self.rng)
+            cs = self.generator.generate(theta0, meth.n_candidates, candidate_seed(self.seed, self.step))
             cand, note = cs.theta, cs.note
             if cfg.include_current and not cs.fallback:
                 cand = np.vstack([theta0[None], cand])

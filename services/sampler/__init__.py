@@ -1,1 +1,5 @@
-"""CVAE candidate sampler (Section 4.2, Algorithm 2). Built in the sampler issue."""
+"""CVAE candidate sampler (paper Section 4.2): differentiable FK, data, model, training, sampler.
+
+Pure modules (no Zenoh): :mod:`torch_fk`, :mod:`dataset`, :mod:`cvae`, :mod:`sampler`;
+``python -m services.sampler.train`` retrains the shipped model in ``models/cvae/``.
+"""
