@@ -35,6 +35,8 @@ EXAMPLES: dict[str, dict] = {
     "health": dict(service="planner", version="0.1.0", uptime_s=12.0, msgs_in=120, msgs_out=118, rejected=2,
                    rejected_by_reason={"shape": 2.0}, last_error="plan_request.theta0: expected shape (8,) but found (7,)",
                    state="ok"),
+    "episode": dict(scenario="A", seed=0, steps=500, total_cost=104.91, tracking_error=0.0073, saturated_steps=0,
+                    missed=0, method="PO-HU", done=True),
     "error": dict(error="plan_request.theta0: expected shape (8,) but found (7,)", reason="shape", id="p-2"),
 }
 

@@ -6,6 +6,7 @@
 | darc/<robot>/human | human_pose (put) | simulator or bridge | predictor, planner |
 | darc/<robot>/forecast | forecast (put) | predictor | planner |
 | darc/<robot>/cmd | command (put) | planner | simulator or bridge |
+| darc/<robot>/episode | episode (put) | simulator | launcher, tools |
 | darc/<robot>/sampler/candidates | candidate_request -> candidate_reply (query) | any -> sampler | |
 | darc/<robot>/planner/plan | plan_request -> plan_reply (query) | any -> planner | |
 | darc/<robot>/<service>/health | health (query, empty payload) | any -> every service | |
@@ -42,6 +43,10 @@ def forecast(robot: str) -> str:
 
 def command(robot: str) -> str:
     return f"darc/{check_robot(robot)}/cmd"
+
+
+def episode(robot: str) -> str:
+    return f"darc/{check_robot(robot)}/episode"
 
 
 def candidates(robot: str) -> str:

@@ -72,7 +72,7 @@ SCHEMAS: dict[str, tuple[Field, ...]] = {
     "forecast": (
         F("step", "i64", doc="step of the last observed pose"),
         F("t", "f64", unit="s"),
-        F("poses", "f64", (6, 6), "m, rad", doc="r(k+1..k+6)"),
+        F("poses", "f64", ("F", 6), "m, rad", doc="r(k+1..k+F): F = 6 for the LSTM, the nominal backend may send more"),
         F("source", "str", choices=FORECAST_SOURCES),
         F("warm", "bool", doc="false while fewer than 10 past poses were seen (hold fallback)"),
     ),
@@ -140,6 +140,17 @@ SCHEMAS: dict[str, tuple[Field, ...]] = {
         F("rejected_by_reason", "map", required=False),
         F("last_error", "str", required=False),
         F("state", "str", choices=("ok", "degraded")),
+    ),
+    "episode": (
+        F("scenario", "str"),
+        F("seed", "i64"),
+        F("steps", "i64", doc="control steps run"),
+        F("total_cost", "f64", doc="C_total of eq. (20)"),
+        F("tracking_error", "f64", unit="m", doc="mean |p_ee - p_human| over steps 1..T"),
+        F("saturated_steps", "i64", doc="commands clipped by the limits"),
+        F("missed", "i64", doc="steps without a fresh command (realtime clock) or timed out (lockstep)"),
+        F("method", "str", required=False, doc="method of the last command"),
+        F("done", "bool", doc="false for a progress report, true at the end"),
     ),
     "error": (
         F("error", "str", doc="what was wrong"),

@@ -1,0 +1,296 @@
+"""The thin shell every DARC service shares: one Zenoh session, a liveliness token, a health
+queryable, counted rejections, decoded/validated subscriptions and queryables, and a graceful
+stop on SIGINT/SIGTERM.
+
+A service's logic lives in its core modules (no Zenoh); its service module wires them to keys:
+
+    with Service("planner", robot, transport) as svc:
+        svc.subscribe(keys.state(robot), "robot_state", on_state)
+        svc.queryable(keys.plan(robot), "plan_request", on_plan)
+        svc.run()                                    # until SIGINT/SIGTERM or svc.stop()
+
+Handlers receive validated messages (dicts with numpy arrays). A malformed message is
+rejected and counted by reason; a handler that raises is counted as ``handler`` and logged;
+a service never dies on a message. Queryables answer errors with an ``error`` message.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import signal
+import threading
+import time
+from collections import Counter
+from typing import Callable
+
+import zenoh
+
+from proto import codec, keys
+from proto.schema import SCHEMA_VERSION, ProtoError
+from services.common.transport import TransportConfig
+
+VERSION = "0.1.0"
+log = logging.getLogger(__name__)
+
+ENC_MSGPACK = zenoh.Encoding(codec.MSGPACK)
+ENC_JSON = zenoh.Encoding.APPLICATION_JSON
+
+
+def _is_json(enc) -> bool:
+    s = str(enc) if enc is not None else ""
+    return "json" in s
+
+
+class QueryFailed(RuntimeError):
+    """A query got no reply in time, or an error reply."""
+
+
+class Service:
+    """One service process's Zenoh presence. See the module docstring."""
+
+    def __init__(self, name: str, robot: str, transport: TransportConfig, version: str = VERSION):
+        self.name = name
+        self.robot = keys.check_robot(robot)
+        self.version = version
+        self.t0 = time.monotonic()
+        self.msgs_in = 0
+        self.msgs_out = 0
+        self.rejected: Counter = Counter()
+        self.last_error = ""
+        self.degraded_reason = ""
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._decls: list = []
+        self.session = transport.open()
+        self._token = self.session.liveliness().declare_token(keys.alive(robot, name))
+        self._decls.append(self.session.declare_queryable(keys.health(robot, name), self._on_health))
+        log.info("%s up (robot %s, zid %s)", name, robot, self.session.zid())
+
+    # ------------------------------------------------------------------ bookkeeping
+    def reject(self, reason: str, error: str) -> None:
+        with self._lock:
+            self.rejected[reason] += 1
+            self.last_error = error[:4000]
+        log.warning("%s rejected (%s): %s", self.name, reason, error)
+
+    def count_in(self) -> None:
+        with self._lock:
+            self.msgs_in += 1
+
+    def count_out(self) -> None:
+        with self._lock:
+            self.msgs_out += 1
+
+    def health(self) -> dict:
+        with self._lock:
+            return {
+                "v": SCHEMA_VERSION, "kind": "health", "service": self.name, "version": self.version,
+                "uptime_s": time.monotonic() - self.t0, "msgs_in": self.msgs_in, "msgs_out": self.msgs_out,
+                "rejected": sum(self.rejected.values()),
+                "rejected_by_reason": {k: float(v) for k, v in self.rejected.items()},
+                "last_error": self.last_error, "state": "degraded" if self.degraded_reason else "ok",
+            }
+
+    def _on_health(self, query: zenoh.Query) -> None:
+        try:
+            msg = self.health()
+            if _is_json(query.encoding):
+                query.reply(query.key_expr, codec.encode_json(msg, "health"), encoding=ENC_JSON)
+            else:
+                query.reply(query.key_expr, codec.encode(msg, "health"), encoding=ENC_MSGPACK)
+        except Exception as exc:  # never let a health query take the service down
+            log.exception("health reply failed: %s", exc)
+
+    # ------------------------------------------------------------------ pub / sub
+    def publisher(self, key: str, kind: str, express: bool = True) -> Callable[[dict], None]:
+        """A function ``put(msg)`` that validates, encodes and publishes ``msg`` on ``key``."""
+        pub = self.session.declare_publisher(key, encoding=ENC_MSGPACK, express=express)
+        self._decls.append(pub)
+
+        def put(msg: dict) -> None:
+            pub.put(codec.encode({"v": SCHEMA_VERSION, "kind": kind, **msg}, kind))
+            self.count_out()
+
+        return put
+
+    def subscribe(self, key: str, kind: str, handler: Callable[[dict], None], inline: bool = False,
+                  maxsize: int = 256) -> None:
+        """Decode and validate every sample on ``key`` as ``kind`` and call ``handler(msg)``.
+
+        By default samples go through a bounded queue to a worker thread (handlers may block,
+        e.g. query another service); ``inline=True`` calls the handler on Zenoh's thread.
+        """
+        q: queue.Queue = queue.Queue(maxsize=maxsize)
+
+        def dispatch(payload: bytes) -> None:
+            try:
+                msg = codec.decode(payload, kind)
+            except ProtoError as exc:
+                self.reject(exc.reason, f"{key}: {exc}")
+                return
+            if msg["kind"] == "error":
+                self.reject("kind", f"{key}: an error message is not a {kind}")
+                return
+            self.count_in()
+            try:
+                handler(msg)
+            except Exception as exc:
+                self.reject("handler", f"{key}: {type(exc).__name__}: {exc}")
+                log.debug("handler failure", exc_info=True)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            payload = sample.payload.to_bytes()
+            if inline:
+                dispatch(payload)
+                return
+            try:
+                q.put_nowait(payload)
+            except queue.Full:
+                self.reject("overflow", f"{key}: queue of {maxsize} full, sample dropped")
+
+        def worker() -> None:
+            while not self._stop.is_set():
+                try:
+                    payload = q.get(timeout=0.1)
+                except queue.Empty:
+                    continue
+                dispatch(payload)
+
+        if not inline:
+            self._start(worker, f"{self.name}-sub-{kind}")
+        self._decls.append(self.session.declare_subscriber(key, on_sample))
+
+    def queryable(self, key: str, kind: str, handler: Callable[[dict], tuple[str, dict]],
+                  workers: int = 1) -> None:
+        """Answer queries on ``key``: decode the payload as ``kind`` (msgpack, or JSON when the
+        query's encoding says so), call ``handler(msg) -> (reply_kind, reply_fields)`` and reply
+        in the same encoding. Any defect gets an ``error`` reply, counted by reason."""
+        q: queue.Queue = queue.Queue(maxsize=1024)
+
+        def answer(query: zenoh.Query) -> None:
+            as_json = _is_json(query.encoding)
+            enc, encode = (ENC_JSON, codec.encode_json) if as_json else (ENC_MSGPACK, codec.encode)
+            rid = None
+            try:
+                raw = query.payload.to_bytes() if query.payload is not None else b""
+                msg = (codec.decode_json if as_json else codec.decode)(raw, kind)
+                rid = msg.get("id")
+                self.count_in()
+                rkind, fields = handler(msg)
+                query.reply(query.key_expr, encode({"v": SCHEMA_VERSION, "kind": rkind, **fields}, rkind), encoding=enc)
+                self.count_out()
+            except ProtoError as exc:
+                self.reject(exc.reason, f"{key}: {exc}")
+                self._reply_err(query, encode, enc, str(exc), exc.reason, rid)
+            except Exception as exc:
+                self.reject("handler", f"{key}: {type(exc).__name__}: {exc}")
+                log.debug("queryable failure", exc_info=True)
+                self._reply_err(query, encode, enc, f"{type(exc).__name__}: {exc}", "handler", rid)
+            finally:
+                query.drop()
+
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                q.put_nowait(query)
+            except queue.Full:
+                self.reject("overflow", f"{key}: query queue full")
+                query.drop()
+
+        def worker() -> None:
+            while not self._stop.is_set():
+                try:
+                    query = q.get(timeout=0.1)
+                except queue.Empty:
+                    continue
+                answer(query)
+
+        for i in range(workers):
+            self._start(worker, f"{self.name}-q{i}-{kind}")
+        self._decls.append(self.session.declare_queryable(key, on_query))
+
+    @staticmethod
+    def _reply_err(query, encode, enc, error: str, reason: str, rid) -> None:
+        err = {"v": SCHEMA_VERSION, "kind": "error", "error": error[:4000], "reason": reason}
+        if isinstance(rid, str):
+            err["id"] = rid
+        try:
+            query.reply_err(encode(err, "error"), encoding=enc)
+        except Exception:
+            log.debug("reply_err failed", exc_info=True)
+
+    def query(self, key: str, msg: dict, kind: str, reply_kind: str, timeout: float = 1.0) -> dict:
+        """Send one query and return the first valid reply of ``reply_kind``.
+
+        Raises :class:`QueryFailed` on timeout, error reply or malformed reply.
+        """
+        payload = codec.encode({"v": SCHEMA_VERSION, "kind": kind, **msg}, kind)
+        replies = self.session.get(key, payload=payload, encoding=ENC_MSGPACK, timeout=timeout)
+        for reply in replies:
+            if reply.ok is not None:
+                try:
+                    return codec.decode(reply.ok.payload.to_bytes(), reply_kind)
+                except ProtoError as exc:
+                    raise QueryFailed(f"{key}: malformed reply: {exc}") from None
+            try:
+                err = codec.decode(reply.err.payload.to_bytes(), "error")
+                raise QueryFailed(f"{key}: {err['error']}")
+            except ProtoError:
+                raise QueryFailed(f"{key}: error reply") from None
+        raise QueryFailed(f"{key}: no reply within {timeout} s")
+
+    # ------------------------------------------------------------------ lifecycle
+    def _start(self, fn, name: str) -> None:
+        t = threading.Thread(target=fn, name=name, daemon=True)
+        t.start()
+        self._threads.append(t)
+
+    def spawn(self, fn, name: str) -> None:
+        """Run ``fn()`` on a daemon thread that the service joins on stop."""
+        self._start(fn, f"{self.name}-{name}")
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop.is_set()
+
+    def wait(self, seconds: float) -> bool:
+        """Sleep up to ``seconds``; True if the service is stopping."""
+        return self._stop.wait(seconds)
+
+    def stop(self, *_args) -> None:
+        self._stop.set()
+
+    def install_signal_handlers(self) -> None:
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGINT, self.stop)
+            signal.signal(signal.SIGTERM, self.stop)
+
+    def run(self) -> None:
+        """Block until SIGINT/SIGTERM or :meth:`stop`."""
+        self.install_signal_handlers()
+        while not self._stop.wait(0.2):
+            pass
+
+    def close(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            if t is not threading.current_thread():
+                t.join(timeout=2.0)
+        for d in reversed(self._decls):
+            try:
+                d.undeclare()
+            except Exception:
+                pass
+        try:
+            self._token.undeclare()
+        except Exception:
+            pass
+        self.session.close()
+        log.info("%s stopped", self.name)
+
+    def __enter__(self) -> "Service":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

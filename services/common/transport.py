@@ -1,0 +1,94 @@
+"""Zenoh session configuration shared by every service (kept apart from service configs).
+
+Embedded default: every service is a Zenoh *peer* that listens on its own TCP loopback
+endpoint and connects to the others' explicitly; multicast scouting is off, so nothing leaves
+127.0.0.1 and no router is needed. Multi-host deployments pass a Zenoh JSON5 config file
+(``deploy/zenoh/*.json5``: router, client, peer) with ``--zenoh-config``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import dataclass, field
+
+import zenoh
+
+#: Loopback ports of the embedded default, one per service.
+DEFAULT_PORTS = {"simulator": 7451, "predictor": 7452, "sampler": 7453, "planner": 7454, "bridge": 7455,
+                 "client": 0}
+
+
+def loopback(port: int) -> str:
+    return f"tcp/127.0.0.1:{port}"
+
+
+def default_mesh(service: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(listen, connect) endpoints of ``service`` in the embedded default."""
+    listen = (loopback(DEFAULT_PORTS[service]),) if DEFAULT_PORTS.get(service) else ()
+    connect = tuple(loopback(p) for s, p in DEFAULT_PORTS.items() if s != service and p and s != "bridge")
+    return listen, connect
+
+
+@dataclass(frozen=True)
+class TransportConfig:
+    """How a process joins the Zenoh network.
+
+    mode : 'peer' or 'client'. listen / connect : endpoints. multicast : multicast scouting.
+    zenoh_config : path of a Zenoh JSON5 config file applied first (then the fields above,
+    when given, override it).
+    """
+
+    mode: str = "peer"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    multicast: bool = False
+    zenoh_config: str | None = None
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.mode not in ("peer", "client", "router"):
+            raise ValueError(f"mode: expected 'peer', 'client' or 'router' but found {self.mode!r}")
+        for ep in self.listen + self.connect:
+            if "/" not in ep:
+                raise ValueError(f"endpoint: expected PROTOCOL/ADDRESS (e.g. tcp/127.0.0.1:7447) but found {ep!r}")
+
+    def to_zenoh(self) -> zenoh.Config:
+        conf = zenoh.Config.from_file(self.zenoh_config) if self.zenoh_config else zenoh.Config()
+        if not self.zenoh_config or self.mode != "peer":
+            conf.insert_json5("mode", json.dumps(self.mode))
+        if self.listen:
+            conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        if self.connect:
+            conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        if not self.zenoh_config:
+            conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast))
+        for k, v in self.extra.items():
+            conf.insert_json5(k, json.dumps(v))
+        return conf
+
+    def open(self) -> zenoh.Session:
+        return zenoh.open(self.to_zenoh())
+
+
+def add_transport_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("zenoh")
+    g.add_argument("--connect", "-e", action="append", default=None, metavar="ENDPOINT",
+                   help="endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7454")
+    g.add_argument("--listen", "-l", action="append", default=None, metavar="ENDPOINT",
+                   help="endpoint to listen on (repeatable)")
+    g.add_argument("--mode", choices=("peer", "client"), default="peer")
+    g.add_argument("--zenoh-config", default=None, metavar="FILE", help="Zenoh JSON5 configuration file")
+    g.add_argument("--multicast", action="store_true", help="enable multicast scouting (off by default)")
+
+
+def transport_from_args(args: argparse.Namespace, service: str) -> TransportConfig:
+    """CLI flags -> TransportConfig; without --listen/--connect/--zenoh-config, the embedded default."""
+    if args.listen is None and args.connect is None and args.zenoh_config is None:
+        listen, connect = default_mesh(service)
+        if args.mode == "client":
+            listen = ()
+    else:
+        listen, connect = tuple(args.listen or ()), tuple(args.connect or ())
+    return TransportConfig(mode=args.mode, listen=listen, connect=connect, multicast=args.multicast,
+                           zenoh_config=args.zenoh_config)
