@@ -1,5 +1,6 @@
-"""One closed-loop co-transportation episode, in process: human (eq. (1)) + planner
-(Algorithm 1) + plant. The services issue runs the same loop over Zenoh.
+"""One closed-loop co-transportation episode: the simulation core (human per eq. (1) + plant,
+cost of eq. (20)) and the in-process loop that closes it with the planner. The simulator
+service drives the same :class:`Simulation` over Zenoh.
 
 Cost per eq. (20): ``C_total = sum_{t=1}^{T} e(t)' Q e(t) + u(t)' R u(t) + kappa |theta_bar*(t) - theta(t)|^2``
 with ``u`` the command the plant applied (after its saturation) and ``theta`` the configuration
@@ -8,16 +9,16 @@ the plan started from.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
 
-from services.common.errors import DarcValueError
+from services.common.errors import DarcValueError, check_array
 from services.common.robot import NPOSE, NTHETA, NU, FetchModel, wrap_angle
 from services.planner.core import Planner, PlannerConfig
 from services.planner.riccati import pose_error
-from services.simulator.plant import KinematicPlant, Plant
+from services.simulator.plant import KinematicPlant, Plant, RobotState
 from services.simulator.scenario import HumanModel, expected_path
 
 #: The paper's Table 1 'Given' configuration, used as the initial pose.
@@ -27,7 +28,8 @@ THETA_GIVEN = (0.0, 0.2, -0.18, -0.5, -0.68, -0.24, 0.95, 2.1)
 @dataclass(frozen=True)
 class EpisodeConfig:
     """scenario : 'A' or 'B'. steps : control steps T. seed : human and candidate seed.
-    planner : the planner's settings (method, H, Q, eta, ...). theta_init : initial (8,)."""
+    planner : the planner's settings (method, H, Q, eta, ...); the human model and the cost
+    of eq. (20) use the same alpha, Sigma, Q, R, kappa. theta_init : initial (8,)."""
 
     scenario: str = "A"
     steps: int = 500
@@ -45,7 +47,8 @@ class EpisodeResult(NamedTuple):
     u : (T, 9) applied commands; e : (T, 6) errors after each step; cost : (T,) per-step terms
     of (20); r : (T+1, 6) realised human path; ee : (T+1, 6) end-effector path;
     theta : (T+1, 8); J_best : (T,) chosen J*; saturated : steps whose command was clipped;
-    exceeded : steps whose planned command exceeded the limits; timings : (T,) plan seconds."""
+    exceeded : steps whose planned command exceeded the limits; timings : (T,) plan seconds;
+    missed : steps run without a fresh command."""
 
     total_cost: float
     tracking_error: float
@@ -59,6 +62,7 @@ class EpisodeResult(NamedTuple):
     saturated: int
     exceeded: int
     timings: np.ndarray
+    missed: int = 0
 
     def summary(self) -> dict:
         return {
@@ -67,8 +71,9 @@ class EpisodeResult(NamedTuple):
             "steps": int(len(self.u)),
             "saturated_steps": self.saturated,
             "exceeded_steps": self.exceeded,
-            "plan_p50_ms": float(np.median(self.timings) * 1e3),
-            "plan_p99_ms": float(np.percentile(self.timings, 99) * 1e3),
+            "missed_steps": self.missed,
+            "plan_p50_ms": float(np.median(self.timings) * 1e3) if len(self.timings) else float("nan"),
+            "plan_p99_ms": float(np.percentile(self.timings, 99) * 1e3) if len(self.timings) else float("nan"),
         }
 
 
@@ -83,6 +88,95 @@ def reference_window(nominal: np.ndarray, observed: np.ndarray, t: int, H: int) 
     return win
 
 
+def scenario_human(scenario: str, steps: int, pc: PlannerConfig, start_ee: np.ndarray) -> HumanModel:
+    """The human model of an episode: designed path from ``start_ee``, alpha and Sigma of ``pc``."""
+    dist = pc.disturbance()
+    return HumanModel(expected_path(scenario, start_ee, steps + 1, pc.dt), dist.alpha, dist.Sigma)
+
+
+def initial_ee(model: FetchModel, theta_init=THETA_GIVEN) -> np.ndarray:
+    """End-effector pose (inertial) of the initial configuration with the base at the origin."""
+    return model.fk(np.asarray(theta_init, dtype=float))
+
+
+class Simulation:
+    """Scenario, realised human path, plant and the running cost of one episode.
+
+    ``observe()`` gives step t's robot state and human pose; ``apply(u, theta_bar)`` applies the
+    command for step t (``u`` None: no fresh command, zero velocity) and accounts eq. (20).
+    """
+
+    def __init__(self, cfg: EpisodeConfig, model: FetchModel, plant: Plant | None = None):
+        self.cfg = cfg
+        self.model = model
+        pc = cfg.planner
+        self.plant = plant or KinematicPlant(model, dt=pc.dt)
+        theta_init = check_array("theta_init", cfg.theta_init, (NTHETA,))
+        self.human = scenario_human(cfg.scenario, cfg.steps, pc, initial_ee(model, theta_init))
+        self.r = self.human.realise(np.random.default_rng([cfg.seed, 1]))
+        self.nominal = self.human.nominal
+        w = pc.weights()
+        self.Q, self.R, self.kappa = w.Q, w.R, pc.kappa
+        T = cfg.steps
+        self.U = np.zeros((T, NU))
+        self.E = np.zeros((T, NPOSE))
+        self.C = np.zeros(T)
+        self.EE = np.zeros((T + 1, NPOSE))
+        self.TH = np.zeros((T + 1, NTHETA))
+        self.t = 0
+        self.saturated = 0
+        self.missed = 0
+        self.state = self.plant.reset(np.array([0.0, 0.0, theta_init[0]]), theta_init[1:])
+        self.EE[0], self.TH[0] = self.state.ee, self.state.theta
+
+    @property
+    def done(self) -> bool:
+        return self.t >= self.cfg.steps
+
+    def observe(self) -> tuple[RobotState, np.ndarray]:
+        """(robot state at step t, realised human pose r(t)); t runs 0..T."""
+        return self.state, self.r[self.t]
+
+    def apply(self, u: np.ndarray | None, theta_bar: np.ndarray | None) -> tuple[RobotState, np.ndarray]:
+        if self.done:
+            raise RuntimeError(f"episode over: {self.cfg.steps} steps already run")
+        t = self.t
+        theta = self.state.theta
+        if u is None:
+            u = np.zeros(NU)
+            theta_bar = theta
+            self.missed += 1
+        u = check_array("u", u, (NU,))
+        theta_bar = check_array("theta_bar", theta_bar, (NTHETA,))
+        self.state = self.plant.apply(u)
+        applied = np.clip(u, -self.model.limits.u_max, self.model.limits.u_max)
+        e = pose_error(self.state.ee, self.r[t + 1])
+        dth = theta_bar - theta
+        dth[self.model.limits.continuous] = wrap_angle(dth[self.model.limits.continuous])
+        self.C[t] = e @ self.Q @ e + applied @ self.R @ applied + self.kappa * dth @ dth
+        self.U[t], self.E[t], self.EE[t + 1], self.TH[t + 1] = applied, e, self.state.ee, self.state.theta
+        self.saturated += int(self.state.saturated)
+        self.t += 1
+        return self.observe()
+
+    def total_cost(self) -> float:
+        return float(self.C[: self.t].sum())
+
+    def tracking_error(self) -> float:
+        n = self.t
+        if n == 0:
+            return 0.0
+        return float(np.mean(np.linalg.norm(self.EE[1 : n + 1, :3] - self.r[1 : n + 1, :3], axis=1)))
+
+    def result(self, J_best=None, exceeded: int = 0, timings=None) -> EpisodeResult:
+        n = self.t
+        return EpisodeResult(
+            self.total_cost(), self.tracking_error(), self.U[:n], self.E[:n], self.C[:n], self.r[: n + 1],
+            self.EE[: n + 1], self.TH[: n + 1], np.asarray(J_best if J_best is not None else np.zeros(n)),
+            self.saturated, exceeded, np.asarray(timings if timings is not None else np.zeros(0)), self.missed,
+        )
+
+
 def run_episode(cfg: EpisodeConfig, model: FetchModel | None = None, plant: Plant | None = None,
                 planner: Planner | None = None) -> EpisodeResult:
     """Run one seeded episode in process and return its costs and traces."""
@@ -90,44 +184,17 @@ def run_episode(cfg: EpisodeConfig, model: FetchModel | None = None, plant: Plan
     pc = cfg.planner
     planner = planner or Planner(pc, model=model, seed=cfg.seed)
     planner.reset(seed=cfg.seed)
-    plant = plant or KinematicPlant(model, dt=pc.dt)
-    theta_init = np.asarray(cfg.theta_init, dtype=float)
-    st = plant.reset(np.array([0.0, 0.0, theta_init[0]]), theta_init[1:])
-    dist = pc.disturbance()
-    human = HumanModel(expected_path(cfg.scenario, st.ee, cfg.steps + 1, pc.dt), dist.alpha, dist.Sigma)
-    rng = np.random.default_rng([cfg.seed, 1])
-    r = human.realise(rng)
-    nominal = human.nominal
+    sim = Simulation(cfg, model, plant)
+    st, r_t = sim.observe()
     T = cfg.steps
-    Q, R, kappa = pc.weights().Q, pc.weights().R, pc.kappa
-    U = np.empty((T, NU))
-    E = np.empty((T, NPOSE))
-    C = np.empty(T)
-    EE = np.empty((T + 1, NPOSE))
-    TH = np.empty((T + 1, NTHETA))
     Jb = np.empty(T)
     tim = np.empty(T)
-    EE[0], TH[0] = st.ee, st.theta
-    saturated = exceeded = 0
+    exceeded = 0
     for t in range(T):
-        theta = st.theta
-        win = reference_window(nominal, r[t], t, pc.H)
-        res = planner.plan(theta, st.base[:2], win)
-        st = plant.apply(res.u)
-        # what the plant applied (after its limits)
-        applied = np.clip(res.u, -model.limits.u_max, model.limits.u_max)
-        e = pose_error(st.ee, r[t + 1])
-        dth = res.theta_bar - theta
-        dth[model.limits.continuous] = wrap_angle(dth[model.limits.continuous])
-        C[t] = e @ Q @ e + applied @ R @ applied + kappa * dth @ dth
-        U[t], E[t], EE[t + 1], TH[t + 1] = applied, e, st.ee, st.theta
+        win = reference_window(sim.nominal, r_t, t, pc.H)
+        res = planner.plan(st.theta, st.base[:2], win)
         Jb[t] = res.J_star[res.index]
         tim[t] = res.timings["total"]
-        saturated += int(st.saturated)
         exceeded += int(res.exceeds_limits)
-    track = float(np.mean(np.linalg.norm(EE[1:, :3] - r[1:, :3], axis=1)))
-    return EpisodeResult(float(C.sum()), track, U, E, C, r, EE, TH, Jb, saturated, exceeded, tim)
-
-
-def config_dict(cfg: EpisodeConfig) -> dict:
-    return asdict(cfg)
+        st, r_t = sim.apply(res.u, res.theta_bar)
+    return sim.result(Jb, exceeded, tim)
