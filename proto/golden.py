@@ -22,7 +22,7 @@ EE = [0.9807, 0.2012, 1.0825, 1.4669, -0.0465, -0.0934]
 EXAMPLES: dict[str, dict] = {
     "robot_state": dict(step=42, t=4.2, base=[0.5, -0.25, 0.1], arm=THETA[1:], torso=0.0, ee=EE, saturated=False),
     "human_pose": dict(step=42, t=4.2, pose=EE),
-    "forecast": dict(step=42, t=4.2, poses=[[EE[0] + 0.01 * i] + EE[1:] for i in range(1, 7)], source="lstm", warm=True),
+    "forecast": dict(step=42, t=4.2, observed=EE, poses=[[EE[0] + 0.01 * i] + EE[1:] for i in range(1, 7)], source="lstm", warm=True),
     "candidate_request": dict(id="c-1", theta0=THETA, k=2, n_samples=100, refine=True, seed=7),
     "candidate_reply": dict(id="c-1", theta=[THETA, [0.01] + THETA[1:]], pose_error=[0.0, 1e-7], fallback=False,
                             note="2 of 100 kept", timings={"sample": 0.21}),

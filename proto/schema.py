@@ -72,6 +72,7 @@ SCHEMAS: dict[str, tuple[Field, ...]] = {
     "forecast": (
         F("step", "i64", doc="step of the last observed pose"),
         F("t", "f64", unit="s"),
+        F("observed", "f64", (6,), "m, rad", doc="r(k), the last observed pose the forecast starts from"),
         F("poses", "f64", ("F", 6), "m, rad", doc="r(k+1..k+F): F = 6 for the LSTM, the nominal backend may send more"),
         F("source", "str", choices=FORECAST_SOURCES),
         F("warm", "bool", doc="false while fewer than 10 past poses were seen (hold fallback)"),
@@ -150,6 +151,8 @@ SCHEMAS: dict[str, tuple[Field, ...]] = {
         F("saturated_steps", "i64", doc="commands clipped by the limits"),
         F("missed", "i64", doc="steps without a fresh command (realtime clock) or timed out (lockstep)"),
         F("method", "str", required=False, doc="method of the last command"),
+        F("latency_p50_ms", "f64", required=False, unit="ms", doc="state published -> command received"),
+        F("latency_p99_ms", "f64", required=False, unit="ms"),
         F("done", "bool", doc="false for a progress report, true at the end"),
     ),
     "error": (

@@ -1,5 +1,7 @@
 """``darc`` command line: one entry point, one subcommand per job.
 
+    darc up --scenario A --method PO-HU --steps 500       the services as processes over Zenoh, one episode
+    darc simulator|planner|sampler|predictor [flags]      one service
     darc run --scenario A --method PO-HU --steps 500      one closed-loop episode (in process)
     darc bench planner --json                             candidate-evaluation timings
     darc model info                                       f(theta) of the paper's 'Given' pose
@@ -98,6 +100,14 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--evaluator", choices=("compiled", "numpy"), default="compiled")
     b.set_defaults(func=_cmd_bench)
 
+    from services.launcher import add_args as add_up_args
+
+    u = sub.add_parser("up", help="start every service as its own process and run one episode")
+    add_up_args(u)
+    u.set_defaults(func=_cmd_up)
+    for name in SERVICE_MAINS:
+        sub.add_parser(name, help=f"run the {name} service (darc {name} --help)", add_help=False)
+
     m = sub.add_parser("model", help="robot model facts")
     m.add_argument("what", choices=("info",))
     m.add_argument("--torso", type=float, default=0.0)
@@ -106,7 +116,26 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+SERVICE_MAINS = {
+    "simulator": "services.simulator.service",
+    "planner": "services.planner.service",
+    "sampler": "services.sampler.service",
+    "predictor": "services.predictor.service",
+}
+
+
+def _cmd_up(args: argparse.Namespace) -> int:
+    from services.launcher import run
+
+    return run(args)
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] in SERVICE_MAINS:  # darc <service> [flags]: the service's own parser
+        import importlib
+
+        return importlib.import_module(SERVICE_MAINS[argv[0]]).main(argv[1:])
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")

@@ -129,7 +129,8 @@ class PlanResult(NamedTuple):
     theta_bar : (8,) chosen configuration.  u_bar : (8,) pose control.
     candidates : (N, 8), J_star : (N,) their expected costs, index : argmin.
     exceeds_limits : whether |u| > u_max anywhere.  pose_optimised : whether a candidate set
-    was evaluated this step.  note : generator summary.  timings : seconds per stage.
+    was evaluated this step.  note : generator summary.  fallback : the generator had no
+    candidate and the set held theta0 alone.  timings : seconds per stage.
     """
 
     u: np.ndarray
@@ -142,6 +143,7 @@ class PlanResult(NamedTuple):
     exceeds_limits: bool
     pose_optimised: bool
     note: str
+    fallback: bool
     timings: dict
 
 
@@ -190,20 +192,27 @@ class Planner:
     draw is seeded (:func:`candidate_seed`)."""
 
     def __init__(self, config: PlannerConfig, model: FetchModel | None = None,
-                 generator: CandidateGenerator | None = None, seed: int = 0):
+                 generator: CandidateGenerator | None = None, seed: int = 0,
+                 weights: CostWeights | None = None, disturbance: Disturbance | None = None):
+        """``weights`` / ``disturbance`` override the scalar-based ones of ``config`` (full Q,
+        R, Sigma, e.g. from a plan request)."""
         self.config = config
         self.method = get_method(config.method)
         self.model = model or FetchModel()
         self.generator = generator or NullSpaceGenerator(self.model)
         self.seed = int(seed)
-        self.weights = config.weights()
-        self.dist_true = config.disturbance()
+        self.weights = weights or config.weights()
+        self.dist_true = disturbance or config.disturbance()
         self.dist = self.dist_true if self.method.human_uncertainty else Disturbance.none()
         self._Rinv = np.linalg.inv(self.weights.R)
         self._evaluate = riccati.EVALUATORS[config.evaluator]
         self._DSD = np.ascontiguousarray(self.dist.D @ self.dist.Sigma @ self.dist.D.T)
         self._fused = FusedEvaluator(self.model) if config.evaluator == "compiled" else None
         self.step = 0
+        if self._fused is not None:  # load the compiled kernels now, not on the first plan
+            th = np.zeros(NTHETA)
+            self.evaluate(th[None], th, np.zeros(2), np.zeros((config.H + 1, NPOSE)))
+            riccati.rollout_compiled(np.eye(NPOSE, NU), np.zeros((1, NPOSE)), np.zeros(NPOSE), self.weights, Rinv=self._Rinv)
 
     def reset(self, seed: int | None = None) -> None:
         self.step = 0
@@ -221,7 +230,7 @@ class Planner:
         if self._fused is not None:
             d = riccati.increments(r_window, self.dist)
             J_star, B, e0, cH = self._fused(np.ascontiguousarray(cand, dtype=float), theta0, base_xy,
-                                            r_window[0], d, cfg.dt, cfg.kappa, cfg.w_theta,
+                                            r_window[0], d, cfg.dt, self.weights.kappa, self.weights.w_theta,
                                             self._Rinv, self.weights.Q, self._DSD)
             return Evaluation(J_star, int(np.argmin(J_star)), B, e0, d, cH)
         s, J = self.model.fk_jacobian(cand)
@@ -229,7 +238,7 @@ class Planner:
         s[:, :2] += base_xy
         e0 = riccati.pose_error(s, r_window[0])
         d = riccati.increments(r_window, self.dist)
-        cH = terminal_cost(cand, theta0, self.model, cfg.kappa, cfg.w_theta)
+        cH = terminal_cost(cand, theta0, self.model, self.weights.kappa, self.weights.w_theta)
         if self._evaluate is riccati.evaluate_compiled:
             J_star = riccati.evaluate_compiled(B, d, e0, self.weights, self.dist, cH, Rinv=self._Rinv)
         else:
@@ -252,6 +261,7 @@ class Planner:
         r_window = check_array("r_window", r_window, (cfg.H + 1, NPOSE))
         do_po = meth.pose_optimisation and (self.step % meth.period == 0)
         note = ""
+        fallback = False
         if candidates is not None:
             cand = check_array("candidates", candidates, (None, NTHETA))
             if len(cand) == 0:
@@ -259,7 +269,7 @@ class Planner:
             do_po = True
         elif do_po:
             cs = self.generator.generate(theta0, meth.n_candidates, candidate_seed(self.seed, self.step))
-            cand, note = cs.theta, cs.note
+            cand, note, fallback = cs.theta, cs.note, cs.fallback
             if cfg.include_current and not cs.fallback:
                 cand = np.vstack([theta0[None], cand])
         else:
@@ -289,6 +299,6 @@ class Planner:
         return PlanResult(
             u=u, u_seq=u_seq, theta_bar=theta_bar, u_bar=u_bar, candidates=cand, J_star=J_star,
             index=idx, exceeds_limits=bool(np.any(np.abs(u) > self.model.limits.u_max)),
-            pose_optimised=do_po, note=note,
+            pose_optimised=do_po, note=note, fallback=fallback,
             timings={"candidates": t1 - t0, "evaluate": t2 - t1, "control": t3 - t2, "total": t3 - t0},
         )

@@ -1,0 +1,196 @@
+"""``darc up``: the whole system on one machine as separate processes (embedded default).
+
+Every service is its own ``python -m services.<name>`` process and a Zenoh peer listening on
+its own loopback port (``--base-port`` + offset) and connecting to the others; multicast
+scouting is off and no router is needed. The launcher joins the same network, waits for the
+simulator's ``episode`` report, prints it, and stops every process with SIGINT (SIGKILL after
+a grace period). Topology and defaults: ``deploy/embedded.toml``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+from proto import keys
+from services.common.transport import TransportConfig, loopback
+
+log = logging.getLogger(__name__)
+
+ORDER = ("sampler", "predictor", "planner", "simulator")
+OFFSET = {"simulator": 1, "predictor": 2, "sampler": 3, "planner": 4, "launcher": 9}
+
+
+def endpoints(base_port: int, name: str, names=ORDER) -> list[str]:
+    """--listen / --connect flags of service ``name`` in the embedded mesh."""
+    args = ["--listen", loopback(base_port + OFFSET[name])]
+    for other in names:
+        if other != name:
+            args += ["--connect", loopback(base_port + OFFSET[other])]
+    return args
+
+
+def service_args(name: str, a: argparse.Namespace) -> list[str]:
+    common = ["--robot", a.robot]
+    if a.config:
+        common += ["--config", a.config]
+    if name == "simulator":
+        out = ["--scenario", a.scenario, "--steps", str(a.steps), "--seed", str(a.seed), "--eta", str(a.eta),
+               "--clock", a.clock, "--plant", a.plant, "--q", str(a.q)]
+        if a.rate:
+            out += ["--rate", str(a.rate)]
+        if a.trace:
+            out += ["--trace", a.trace]
+        return common + out
+    if name == "planner":
+        return common + ["--seed", str(a.seed), "--method", a.method, "-H", str(a.horizon), "--q", str(a.q),
+                         "--eta", str(a.eta)]
+    if name == "predictor":
+        return common + ["--backend", a.backend, "--scenario", a.scenario, "--steps", str(a.steps)]
+    if name == "sampler":
+        return common + ["--generator", a.generator]
+    raise ValueError(name)
+
+
+class Launcher:
+    """Start, watch and stop the service processes."""
+
+    def __init__(self, a: argparse.Namespace):
+        self.a = a
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.logdir = Path(a.logdir or tempfile.mkdtemp(prefix="darc-up-"))
+        self.logdir.mkdir(parents=True, exist_ok=True)
+
+    def start(self, name: str) -> subprocess.Popen:
+        cmd = [sys.executable, "-m", f"services.{name}"] + service_args(name, self.a) + endpoints(self.a.base_port, name)
+        err = None if self.a.verbose else open(self.logdir / f"{name}.log", "w")
+        log.info("starting %s: %s", name, " ".join(cmd))
+        p = subprocess.Popen(cmd, stdout=err or None, stderr=subprocess.STDOUT if err else None,
+                             start_new_session=True)
+        self.procs[name] = p
+        return p
+
+    def stop(self, grace: float = 5.0) -> dict[str, int]:
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        end = time.monotonic() + grace
+        codes = {}
+        for name, p in self.procs.items():
+            try:
+                codes[name] = p.wait(timeout=max(0.1, end - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                log.warning("%s did not stop within %.0f s: killing", name, grace)
+                p.kill()
+                codes[name] = p.wait()
+        return codes
+
+
+def run(a: argparse.Namespace) -> int:
+    import zenoh
+
+    from proto import codec
+
+    la = Launcher(a)
+    transport = TransportConfig(listen=(loopback(a.base_port + OFFSET["launcher"]),),
+                                connect=tuple(loopback(a.base_port + OFFSET[n]) for n in ORDER))
+    done = threading.Event()
+    result: dict = {}
+
+    def on_episode(sample) -> None:
+        try:
+            msg = codec.decode(sample.payload.to_bytes(), "episode")
+        except Exception as exc:
+            log.warning("bad episode report: %s", exc)
+            return
+        if msg.get("done") or msg["steps"] >= a.steps:
+            result.update(msg)
+            done.set()
+
+    stop_requested = threading.Event()
+
+    def on_signal(*_):
+        stop_requested.set()
+        done.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    session = zenoh.open(transport.to_zenoh())
+    sub = session.declare_subscriber(keys.episode(a.robot), on_episode)
+    t0 = time.monotonic()
+    try:
+        for name in ORDER:
+            la.start(name)
+        while not done.wait(0.2):
+            dead = {n: p.returncode for n, p in la.procs.items() if p.poll() is not None and p.returncode != 0}
+            if dead:
+                print(f"darc up: service(s) exited early: {dead}; logs in {la.logdir}", file=sys.stderr)
+                return 1
+            if la.procs["simulator"].poll() is not None and not done.is_set():
+                done.wait(1.0)
+                if not result:
+                    print(f"darc up: the simulator ended without an episode report; logs in {la.logdir}", file=sys.stderr)
+                    return 1
+            if a.timeout and time.monotonic() - t0 > a.timeout:
+                print(f"darc up: no episode report within {a.timeout} s; logs in {la.logdir}", file=sys.stderr)
+                return 1
+        if a.keep and not stop_requested.is_set():
+            print("services up; Ctrl-C stops them", file=sys.stderr)
+            stop_requested.wait()
+    finally:
+        codes = la.stop()
+        sub.undeclare()
+        session.close()
+    if not result:
+        return 130 if stop_requested.is_set() else 1
+    out = {"scenario": a.scenario, "method": a.method, "seed": a.seed, "eta": a.eta, "H": a.horizon,
+           "clock": a.clock, "backend": a.backend, **{k: v for k, v in result.items() if k not in ("v", "kind")},
+           "wall_s": time.monotonic() - t0, "exit_codes": codes}
+    if a.json:
+        print(json.dumps(out))
+    else:
+        print(f"scenario {a.scenario}  method {a.method}  seed {a.seed}  eta {a.eta}  H {a.horizon}  "
+              f"({a.clock}, {len(ORDER)} services over Zenoh)")
+        print(f"total cost C_total (eq. 20): {out['total_cost']:.2f}")
+        print(f"mean tracking error: {out['tracking_error'] * 1000:.2f} mm")
+        print(f"steps {out['steps']}, missed {out['missed']}, clipped {out['saturated_steps']}; "
+              f"state->command p50 {out.get('latency_p50_ms', float('nan')):.2f} ms, "
+              f"p99 {out.get('latency_p99_ms', float('nan')):.2f} ms; wall {out['wall_s']:.1f} s")
+    bad = {n: c for n, c in codes.items() if c not in (0, -signal.SIGINT, 130)}
+    if bad:
+        print(f"darc up: unclean exit codes {bad}; logs in {la.logdir}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def add_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", choices=("A", "B"), default="A")
+    p.add_argument("--method", default="PO-HU")
+    p.add_argument("--steps", type=int, default=500)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--eta", type=float, default=0.3)
+    p.add_argument("--horizon", "-H", type=int, default=8)
+    p.add_argument("--q", type=float, default=1500.0)
+    p.add_argument("--backend", default="nominal", help="predictor backend: nominal, lstm, constant_velocity, hold")
+    p.add_argument("--generator", default="nullspace", help="sampler generator: nullspace or cvae")
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--rate", type=float, default=0.0, help="realtime rate (Hz); default 1/dt")
+    p.add_argument("--plant", choices=("kinematic", "pybullet"), default="pybullet")
+    p.add_argument("--robot", default="fetch")
+    p.add_argument("--config", default=None, help="TOML file with per-service tables")
+    p.add_argument("--base-port", type=int, default=7450)
+    p.add_argument("--trace", default=None, help="simulator writes per-step arrays to this .npz")
+    p.add_argument("--logdir", default=None)
+    p.add_argument("--timeout", type=float, default=0.0, help="give up after this many seconds (0: never)")
+    p.add_argument("--keep", action="store_true", help="keep the services up after the episode until Ctrl-C")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--verbose", action="store_true", help="services log to this terminal")

@@ -1,0 +1,226 @@
+"""Planner service: Algorithm 1 over Zenoh.
+
+Reads ``darc/<robot>/state`` (robot_state), ``darc/<robot>/forecast`` (forecast) and
+``darc/<robot>/human`` (human_pose, for the constant-velocity fallback). Queries
+``darc/<robot>/sampler/candidates``. Writes ``darc/<robot>/cmd`` (command). Serves the stateless
+``darc/<robot>/planner/plan`` queryable (plan_request -> plan_reply; msgpack or JSON).
+
+For every state k the planner waits (``forecast_timeout``) for the forecast of step k, builds
+the window ``[r(k), forecast(k+1..k+H)]``, draws the candidates from the sampler with the seed
+``candidate_seed(seed, k)`` and publishes the command for step k. Without a sampler reply it
+plans on the current configuration alone; without a forecast it extrapolates the last two
+observed human poses at constant velocity; either marks the command and health 'degraded'.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+import time
+from dataclasses import dataclass, fields, replace
+
+import numpy as np
+
+from proto import keys
+from services.common.config import from_file_and_args
+from services.common.robot import NPOSE, NTHETA, FetchModel
+from services.common.service import QueryFailed, Service
+from services.common.transport import TransportConfig, add_transport_args, transport_from_args
+from services.planner.candidates import CandidateSet
+from services.planner.core import Planner, PlannerConfig
+from services.planner.pool import PlanPool, plan_reply, planner_config_for
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class PlannerServiceConfig:
+    """robot : key prefix. seed : episode seed (candidate draws). Planner settings as
+    :class:`~services.planner.core.PlannerConfig`. sampler_timeout, forecast_timeout : seconds
+    to wait for a sampler reply and for the forecast of the current step. pool, workers : the
+    plan queryable's worker pool ('thread' or 'process', size) — see ``darc bench pool``."""
+
+    robot: str = "fetch"
+    seed: int = 0
+    method: str = "PO-HU"
+    H: int = 8
+    q_weight: float = 1500.0
+    r_weight: float = 1.0
+    kappa: float = 1.0
+    w_theta: float = 1.0
+    eta: float = 0.3
+    alpha: tuple = (0.0035, 0.0055, 0.0027)
+    sigma_std: tuple = (0.011, 0.02, 0.013)
+    sigma_is_std: bool = True
+    dt: float = 0.1
+    evaluator: str = "compiled"
+    solver: str = "closed_form"
+    include_current: bool = True
+    sampler_timeout: float = 2.0
+    forecast_timeout: float = 2.0
+    pool: str = "thread"
+    workers: int = 1
+
+    def planner(self) -> PlannerConfig:
+        names = {f.name for f in fields(PlannerConfig)}
+        kw = {f.name: getattr(self, f.name) for f in fields(self) if f.name in names}
+        kw["tau"] = self.dt
+        return PlannerConfig(**kw)
+
+
+class RemoteGenerator:
+    """Candidate generator that asks the sampler service (same contract as the in-process ones)."""
+
+    def __init__(self, svc: Service, robot: str, timeout: float):
+        self.svc, self.robot, self.timeout = svc, robot, timeout
+        self.available = True
+        self._n = 0
+
+    def generate(self, theta0: np.ndarray, K: int, rng) -> CandidateSet:
+        seed = int(rng) if isinstance(rng, (int, np.integer)) else int(np.random.default_rng(rng).integers(2**31))
+        self._n += 1
+        try:
+            rep = self.svc.query(keys.candidates(self.robot),
+                                 {"id": f"{self.svc.name}-{self._n}", "theta0": theta0, "k": int(K), "seed": seed},
+                                 "candidate_request", "candidate_reply", timeout=self.timeout)
+        except QueryFailed as exc:
+            if self.available:
+                log.warning("sampler unavailable, planning without pose optimisation: %s", exc)
+            self.available = False
+            self.svc.degraded_reason = f"sampler: {exc}"
+            return CandidateSet(theta0[None].copy(), np.zeros(1), True, f"sampler unavailable ({exc}); current configuration only")
+        if not self.available:
+            log.info("sampler back: pose optimisation resumed")
+        self.available = True
+        return CandidateSet(rep["theta"], rep["pose_error"], rep["fallback"], rep.get("note", ""))
+
+
+class Inputs:
+    """Latest forecast per step and the last two observed human poses."""
+
+    def __init__(self):
+        self.cv = threading.Condition()
+        self.forecasts: dict[int, dict] = {}
+        self.latest_forecast: dict | None = None
+        self.human: list[dict] = []
+
+    def on_forecast(self, msg: dict) -> None:
+        with self.cv:
+            self.forecasts[msg["step"]] = msg
+            for k in [k for k in self.forecasts if k < msg["step"] - 50]:
+                del self.forecasts[k]
+            if self.latest_forecast is None or msg["step"] >= self.latest_forecast["step"]:
+                self.latest_forecast = msg
+            self.cv.notify_all()
+
+    def on_human(self, msg: dict) -> None:
+        with self.cv:
+            self.human = (self.human + [msg])[-2:]
+            self.cv.notify_all()
+
+    def wait_forecast(self, step: int, timeout: float, stopping) -> dict | None:
+        end = time.monotonic() + timeout
+        with self.cv:
+            while step not in self.forecasts:
+                left = end - time.monotonic()
+                if left <= 0 or stopping():
+                    return None
+                self.cv.wait(min(left, 0.05))
+            return self.forecasts[step]
+
+
+def window_from_forecast(fc: dict, H: int) -> np.ndarray:
+    """[r(k), r(k+1..k+H)] from a forecast message; past its last pose the last pose is held."""
+    poses = fc["poses"]
+    idx = np.minimum(np.arange(H), len(poses) - 1)
+    return np.vstack([fc["observed"][None], poses[idx]])
+
+
+def window_constant_velocity(human: list[dict], H: int) -> np.ndarray | None:
+    """Fallback window from the last two observed poses (None if fewer than one)."""
+    if not human:
+        return None
+    r = human[-1]["pose"]
+    v = (r - human[-2]["pose"]) / max(1, human[-1]["step"] - human[-2]["step"]) if len(human) == 2 else np.zeros(NPOSE)
+    return r[None] + np.arange(H + 1)[:, None] * v[None]
+
+
+def serve(cfg: PlannerServiceConfig, transport: TransportConfig, ready: threading.Event | None = None) -> None:
+    model = FetchModel()
+    pc = cfg.planner()
+    inputs = Inputs()
+    with Service("planner", cfg.robot, transport) as svc:
+        svc.install_signal_handlers()
+        gen = RemoteGenerator(svc, cfg.robot, cfg.sampler_timeout)
+        planner = Planner(pc, model=model, generator=gen, seed=cfg.seed)
+        put_cmd = svc.publisher(keys.command(cfg.robot), "command")
+        pool = PlanPool(cfg.pool, cfg.workers, pc, generator=gen)
+
+        def on_state(msg: dict) -> None:
+            k = msg["step"]
+            t0 = time.perf_counter()
+            fc = inputs.wait_forecast(k, cfg.forecast_timeout, lambda: svc.stopping)
+            notes = []
+            if fc is not None:
+                win = window_from_forecast(fc, pc.H)
+            else:
+                with inputs.cv:
+                    win = window_constant_velocity(inputs.human, pc.H)
+                if win is None:
+                    svc.reject("no_reference", f"state {k}: no forecast and no human pose yet; no command")
+                    return
+                notes.append("predictor unavailable: constant-velocity extrapolation")
+                svc.degraded_reason = "predictor"
+            t1 = time.perf_counter()
+            theta0 = np.concatenate([[msg["base"][2]], msg["arm"]])
+            planner.step = k
+            res = planner.plan(theta0, msg["base"][:2], win)
+            sampler_down = res.fallback and not gen.available
+            if sampler_down:
+                notes.append(res.note)
+            degraded = fc is None or sampler_down
+            if not degraded:
+                svc.degraded_reason = ""
+            timings = {k2: v * 1e3 for k2, v in res.timings.items()}
+            timings["wait_forecast"] = (t1 - t0) * 1e3
+            put_cmd({"step": k, "t": msg["t"], "u": res.u, "theta_bar": res.theta_bar,
+                     "J_star": float(res.J_star[res.index]), "method": pc.method, "degraded": degraded,
+                     "note": "; ".join(notes), "timings": timings})
+
+        def on_plan(msg: dict):
+            with inputs.cv:
+                fc = inputs.latest_forecast
+            return "plan_reply", pool.plan(msg, fc)
+
+        svc.subscribe(keys.forecast(cfg.robot), "forecast", inputs.on_forecast, inline=True)
+        svc.subscribe(keys.human(cfg.robot), "human_pose", inputs.on_human, inline=True)
+        svc.subscribe(keys.state(cfg.robot), "robot_state", on_state)
+        svc.queryable(keys.plan(cfg.robot), "plan_request", on_plan, workers=max(1, cfg.workers))
+        if ready is not None:
+            ready.set()
+        svc.run()
+        pool.close()
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="darc planner", description=__doc__.splitlines()[0])
+    p.add_argument("--config", help="TOML file with a [planner] table")
+    p.add_argument("--robot")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--method")
+    p.add_argument("--horizon", "-H", dest="H", type=int)
+    p.add_argument("--q", dest="q_weight", type=float)
+    p.add_argument("--eta", type=float)
+    p.add_argument("--solver", choices=("closed_form", "qp"))
+    p.add_argument("--pool", choices=("thread", "process"))
+    p.add_argument("--workers", type=int)
+    p.add_argument("-v", "--verbose", action="store_true")
+    add_transport_args(p)
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(asctime)s planner %(levelname)s %(message)s")
+    over = {k: getattr(args, k) for k in ("robot", "seed", "method", "H", "q_weight", "eta", "solver", "pool", "workers")}
+    cfg = from_file_and_args(PlannerServiceConfig, args.config, "planner", over)
+    serve(cfg, transport_from_args(args, "planner"))
+    return 0

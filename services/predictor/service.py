@@ -1,0 +1,93 @@
+"""Predictor service: forecasts of the human's next poses.
+
+Reads ``darc/<robot>/human`` (human_pose). Writes ``darc/<robot>/forecast`` (forecast) for every
+observed pose: the last observation and the next F poses. Backends (services/predictor/forecast.py):
+``lstm`` (Appendix A, F = 6; hold fallback during its 10-pose warm-up, ``warm=false``),
+``nominal`` (the known path of the scenario, for the paper's N experiments; F = ``horizon``),
+``constant_velocity`` and ``hold``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from proto import keys
+from services.common.config import from_file_and_args
+from services.common.robot import FetchModel
+from services.common.service import Service
+from services.common.transport import TransportConfig, add_transport_args, transport_from_args
+from services.planner.core import PlannerConfig
+from services.predictor.forecast import BACKENDS, make_predictor
+from services.simulator.episode import initial_ee, scenario_human
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class PredictorConfig:
+    """robot : key prefix. backend : lstm, nominal, constant_velocity or hold. scenario, steps,
+    alpha, dt : the known path for ``nominal`` (the same as the simulator's). horizon : poses
+    per forecast for ``nominal`` (the LSTM always gives 6). history : poses kept."""
+
+    robot: str = "fetch"
+    backend: str = "nominal"
+    scenario: str = "A"
+    steps: int = 500
+    alpha: tuple = (0.0035, 0.0055, 0.0027)
+    dt: float = 0.1
+    horizon: int = 24
+    history: int = 32
+
+    def __post_init__(self):
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend: expected one of {list(BACKENDS)} but found {self.backend!r}")
+
+
+def build_predictor(cfg: PredictorConfig):
+    if cfg.backend == "nominal":
+        pc = PlannerConfig(alpha=tuple(cfg.alpha), dt=cfg.dt, tau=cfg.dt)
+        nominal = scenario_human(cfg.scenario, cfg.steps, pc, initial_ee(FetchModel())).nominal
+        return make_predictor("nominal", nominal=nominal, horizon=cfg.horizon)
+    return make_predictor(cfg.backend)
+
+
+def serve(cfg: PredictorConfig, transport: TransportConfig) -> None:
+    predictor = build_predictor(cfg)
+    hist: deque = deque(maxlen=cfg.history)
+    with Service("predictor", cfg.robot, transport) as svc:
+        put = svc.publisher(keys.forecast(cfg.robot), "forecast")
+
+        def on_human(msg: dict) -> None:
+            if hist and msg["step"] <= hist[-1][0]:
+                hist.clear()  # a new episode (or a restart of the simulator)
+            hist.append((msg["step"], msg["pose"]))
+            fc = predictor.forecast(np.array([p for _, p in hist]), msg["step"])
+            put({"step": msg["step"], "t": msg["t"], "observed": msg["pose"], "poses": fc.poses,
+                 "source": fc.source.split()[0], "warm": bool(fc.warm)})
+
+        svc.subscribe(keys.human(cfg.robot), "human_pose", on_human)
+        svc.run()
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="darc predictor", description=__doc__.splitlines()[0])
+    p.add_argument("--config", help="TOML file with a [predictor] table")
+    p.add_argument("--robot")
+    p.add_argument("--backend", choices=BACKENDS)
+    p.add_argument("--scenario", choices=("A", "B"))
+    p.add_argument("--steps", type=int)
+    p.add_argument("--horizon", type=int)
+    p.add_argument("-v", "--verbose", action="store_true")
+    add_transport_args(p)
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(asctime)s predictor %(levelname)s %(message)s")
+    over = {k: getattr(args, k) for k in ("robot", "backend", "scenario", "steps", "horizon")}
+    cfg = from_file_and_args(PredictorConfig, args.config, "predictor", over)
+    serve(cfg, transport_from_args(args, "predictor"))
+    return 0

@@ -1,0 +1,5 @@
+import sys
+
+from services.sampler.service import main
+
+sys.exit(main())

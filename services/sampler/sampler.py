@@ -1,0 +1,156 @@
+"""CVAE candidate generator (paper Section 5.1 selection), same protocol as
+:class:`services.planner.candidates.NullSpaceGenerator`.
+
+``generate(theta0, K, rng)``: condition on ``s = f(theta0)`` and ``theta0``; decode
+``n_samples`` latent draws ``xi ~ N(0, I)`` in one batched forward pass; drop candidates that
+violate a bounded joint's limits or whose pose MSE (mean over the 6 pose components, angles
+wrapped) exceeds ``mse_tol``; keep the best K by ``|theta_hat - theta0|^2 + |f(theta_hat) - s|^2``;
+optionally refine them onto the exact pose with damped least squares.
+
+Continuous joints (phi and the roll joints, DESIGN decision 8) are wrapped into [-pi, pi] for
+the network and the offset is added back, so candidates stay next to the given ``theta0``.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from services.common.errors import DarcValueError, check_array
+from services.common.robot import NTHETA, FetchModel, wrap_angle
+from services.planner.candidates import CandidateSet, dls_refine
+from services.sampler.cvae import CVAE, load_model
+
+DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "cvae" / "cvae.pt"
+
+
+def _reach(m: FetchModel) -> tuple[np.ndarray, float]:
+    """Shoulder position in Xi (at phi = 0 the shoulder pan axis is at the same xy for any
+    heading up to rotation) and an upper bound of the arm's reach from it."""
+    pm = m.model
+    j_sh = pm.getJointId("shoulder_pan_joint")
+    centre = np.asarray(pm.jointPlacements[j_sh].translation, dtype=float)
+    reach = sum(float(np.linalg.norm(pm.jointPlacements[j].translation)) for j in range(j_sh + 1, pm.njoints))
+    reach += float(np.linalg.norm(pm.frames[m.ee_frame].placement.translation))
+    return centre, reach
+
+
+class CVAESampler:
+    """Candidate set from the trained CVAE.
+
+    Parameters
+    ----------
+    model_path : path or CVAE, optional
+        ``cvae.pt`` (or its directory), or a model instance; default ``models/cvae/cvae.pt``.
+    fetch_model : FetchModel, optional
+    n_samples : int   latent draws per call (paper: 100).
+    k : int           default K when ``generate`` is given ``K=None`` (paper: 20).
+    mse_tol : float   max pose MSE of a kept candidate (paper: 0.02).
+    refine : bool     run ``dls_refine`` onto the exact pose on the kept candidates.
+    refine_iters : int
+    """
+
+    def __init__(self, model_path=None, fetch_model: FetchModel | None = None, n_samples: int = 100,
+                 k: int = 20, mse_tol: float = 0.02, refine: bool = False, refine_iters: int = 3):
+        if isinstance(model_path, CVAE):
+            self.net = model_path.eval()
+        else:
+            self.net = load_model(model_path if model_path is not None else DEFAULT_MODEL)
+        self.model = fetch_model or FetchModel()
+        for name, v in (("n_samples", n_samples), ("k", k), ("refine_iters", refine_iters)):
+            if not isinstance(v, (int, np.integer)) or v < (0 if name == "refine_iters" else 1):
+                raise DarcValueError(f"{name}: expected a positive integer but found {v!r}")
+        if not (np.isfinite(mse_tol) and mse_tol > 0):
+            raise DarcValueError(f"mse_tol: expected a finite value > 0 but found {mse_tol!r}")
+        self.n_samples, self.k, self.mse_tol = int(n_samples), int(k), float(mse_tol)
+        self.refine, self.refine_iters = bool(refine), int(refine_iters)
+        self._centre, self._reach = _reach(self.model)
+        self._cont = self.model.limits.continuous
+
+    # ------------------------------------------------------------------ checks
+    def _check(self, theta0, K):
+        theta0 = check_array("theta0", theta0, (NTHETA,))
+        if K is None:
+            K = self.k
+        if not isinstance(K, (int, np.integer)) or K < 1:
+            raise DarcValueError(f"K: expected an integer >= 1 but found {K!r}")
+        if self.n_samples < K:
+            raise DarcValueError(f"n_samples: expected >= K = {K} but found {self.n_samples}")
+        if not self.model.within_limits(theta0)[0]:
+            lim = self.model.limits
+            b = ~lim.continuous
+            bad = np.where(b & ((theta0 < lim.lower) | (theta0 > lim.upper)))[0]
+            i = int(bad[0])
+            raise DarcValueError(
+                f"theta0: expected joint {i} within [{lim.lower[i]:.4g}, {lim.upper[i]:.4g}] but found {theta0[i]:.6g}")
+        return theta0, int(K)
+
+    def _check_pose(self, s: np.ndarray, phi: float) -> None:
+        # Shoulder centre rotates with the heading about z.
+        c, sn = math.cos(phi), math.sin(phi)
+        ctr = np.array([c * self._centre[0] - sn * self._centre[1], sn * self._centre[0] + c * self._centre[1],
+                        self._centre[2]])
+        d = float(np.linalg.norm(s[:3] - ctr))
+        if d > self._reach + 1e-9:
+            raise DarcValueError(
+                f"s_target: expected a position within {self._reach:.4g} m of the shoulder but found {d:.4g} m")
+
+    # ------------------------------------------------------------------ main
+    def decode(self, theta0: np.ndarray, s: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+        """Raw CVAE samples (n, 8) for condition (s, theta0); continuous joints unwrapped
+        back next to ``theta0``."""
+        offset = np.where(self._cont, theta0 - wrap_angle(theta0), 0.0)
+        th0w = theta0 - offset
+        xi = rng.standard_normal((n, self.net.latent)).astype(np.float32)
+        prev = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            with torch.no_grad():
+                out = self.net.decode(torch.from_numpy(xi),
+                                      torch.tensor(s, dtype=torch.float32).expand(n, -1),
+                                      torch.tensor(th0w, dtype=torch.float32).expand(n, -1))
+        finally:
+            torch.set_num_threads(prev)
+        return out.numpy().astype(float) + offset
+
+    def generate(self, theta0: np.ndarray, K: int | None = None, rng: np.random.Generator | None = None,
+                 s_target: np.ndarray | None = None) -> CandidateSet:
+        """K candidates near ``theta0`` keeping ``s_target`` (default ``f(theta0)``)."""
+        theta0, K = self._check(theta0, K)
+        rng = rng if rng is not None else np.random.default_rng()
+        if s_target is None:
+            s = self.model.fk(theta0)
+        else:
+            s = check_array("s_target", s_target, (6,))
+        self._check_pose(s, float(theta0[0]))
+        cand = self.decode(theta0, s, self.n_samples, rng)
+        ok = np.all(np.isfinite(cand), axis=1) & self.model.within_limits(cand)
+        n_lim = int(np.sum(~ok))
+        cand = cand[ok]
+        if len(cand):
+            err = self.model.fk(cand) - s
+            err[:, 3:] = wrap_angle(err[:, 3:])
+            mse = np.mean(err**2, axis=1)
+            keep = mse <= self.mse_tol
+            cand, err, mse = cand[keep], err[keep], mse[keep]
+        n_pose = self.n_samples - n_lim - len(cand)
+        if len(cand) == 0:
+            return CandidateSet(theta0[None].copy(), np.zeros(1), True,
+                                f"no CVAE sample of {self.n_samples} met the joint limits ({n_lim} dropped) "
+                                f"and pose MSE <= {self.mse_tol} ({n_pose} dropped); current configuration only")
+        score = np.sum((cand - theta0) ** 2, axis=1) + np.sum(err**2, axis=1)
+        order = np.argsort(score, kind="stable")[:K]
+        cand, err = cand[order], err[order]
+        note = (f"{len(cand)} of {self.n_samples} CVAE samples kept ({n_lim} off limits, "
+                f"{n_pose} pose MSE > {self.mse_tol})")
+        if self.refine:
+            ref, rerr = dls_refine(self.model, cand, s, iters=self.refine_iters)
+            good = self.model.within_limits(ref)
+            # A refined candidate leaving the limits falls back to its unrefined version.
+            cand = np.where(good[:, None], ref, cand)
+            err = np.where(good[:, None], rerr, err)
+            note += f"; refined ({int(good.sum())} by {self.refine_iters} DLS steps)"
+        return CandidateSet(cand, np.max(np.abs(err), axis=1), False, note)

@@ -1,0 +1,77 @@
+"""Sampler service: candidate joint configurations on a queryable.
+
+Serves ``darc/<robot>/sampler/candidates`` (candidate_request -> candidate_reply). The
+generator is the CVAE (``--generator cvae``, trained weights from models/) or the null-space
+stand-in (``nullspace``). A request's ``seed`` makes the draw reproducible.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+from dataclasses import dataclass
+
+from proto import keys
+from services.common.config import from_file_and_args
+from services.common.robot import FetchModel
+from services.common.service import Service
+from services.common.transport import TransportConfig, add_transport_args, transport_from_args
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SamplerConfig:
+    """robot : key prefix. generator : 'nullspace' or 'cvae'. k : default candidates per
+    request. workers : queryable threads."""
+
+    robot: str = "fetch"
+    generator: str = "nullspace"
+    k: int = 20
+    workers: int = 1
+
+    def __post_init__(self):
+        if self.generator not in ("nullspace", "cvae"):
+            raise ValueError(f"generator: expected 'nullspace' or 'cvae' but found {self.generator!r}")
+
+
+def make_generator(name: str, model: FetchModel):
+    if name == "cvae":
+        from services.sampler.sampler import CVAESampler
+
+        return CVAESampler(fetch_model=model)
+    from services.planner.candidates import NullSpaceGenerator
+
+    return NullSpaceGenerator(model)
+
+
+def serve(cfg: SamplerConfig, transport: TransportConfig) -> None:
+    model = FetchModel()
+    gen = make_generator(cfg.generator, model)
+    with Service("sampler", cfg.robot, transport) as svc:
+
+        def on_request(msg: dict):
+            t0 = time.perf_counter()
+            cs = gen.generate(msg["theta0"], msg.get("k", cfg.k), msg.get("seed"))
+            out = {"id": msg["id"], "theta": cs.theta, "pose_error": cs.pose_error, "fallback": bool(cs.fallback),
+                   "note": cs.note[:4000], "timings": {"generate": (time.perf_counter() - t0) * 1e3}}
+            return "candidate_reply", out
+
+        svc.queryable(keys.candidates(cfg.robot), "candidate_request", on_request, workers=cfg.workers)
+        svc.run()
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="darc sampler", description=__doc__.splitlines()[0])
+    p.add_argument("--config", help="TOML file with a [sampler] table")
+    p.add_argument("--robot")
+    p.add_argument("--generator", choices=("nullspace", "cvae"))
+    p.add_argument("-v", "--verbose", action="store_true")
+    add_transport_args(p)
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(asctime)s sampler %(levelname)s %(message)s")
+    cfg = from_file_and_args(SamplerConfig, args.config, "sampler", {"robot": args.robot, "generator": args.generator})
+    serve(cfg, transport_from_args(args, "sampler"))
+    return 0
