@@ -108,6 +108,21 @@ def build_parser() -> argparse.ArgumentParser:
     for name in SERVICE_MAINS:
         sub.add_parser(name, help=f"run the {name} service (darc {name} --help)", add_help=False)
 
+    q = sub.add_parser("plan", help="ask the running planner for a plan (JSON in, JSON out)")
+    q.add_argument("--json", required=True, help="plan_request as a JSON object, e.g. '{\"theta0\": [...], \"base\": [0,0,0]}'")
+    q.add_argument("--robot", default="fetch")
+    q.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                   help="endpoint to connect to (default: every service of the embedded mesh on loopback)")
+    q.add_argument("--timeout", type=float, default=3.0)
+    q.set_defaults(func=_cmd_plan)
+
+    h = sub.add_parser("health", help="health of the running services")
+    h.add_argument("services", nargs="*")
+    h.add_argument("--robot", default="fetch")
+    h.add_argument("--connect", action="append", default=None, metavar="ENDPOINT")
+    h.add_argument("--timeout", type=float, default=2.0)
+    h.set_defaults(func=_cmd_health)
+
     m = sub.add_parser("model", help="robot model facts")
     m.add_argument("what", choices=("info",))
     m.add_argument("--torso", type=float, default=0.0)
@@ -122,6 +137,33 @@ SERVICE_MAINS = {
     "sampler": "services.sampler.service",
     "predictor": "services.predictor.service",
 }
+
+
+def _cmd_plan(args: argparse.Namespace) -> int:
+    from services.client import PlanError, PlannerClient
+
+    with PlannerClient(robot=args.robot, connect=args.connect, timeout=args.timeout) as c:
+        try:
+            reply = c.plan_json(args.json)
+        except PlanError as exc:
+            print(f"darc plan: {exc}", file=sys.stderr)
+            return 1
+    print(json.dumps(reply))
+    return 0 if reply.get("kind") == "plan_reply" else 1
+
+
+def _cmd_health(args: argparse.Namespace) -> int:
+    from services.client import PlanError, PlannerClient
+
+    out = {}
+    with PlannerClient(robot=args.robot, connect=args.connect, timeout=args.timeout) as c:
+        for name in args.services or c.alive():
+            try:
+                out[name] = c.health(name)
+            except (PlanError, ValueError) as exc:
+                out[name] = {"error": str(exc)}
+    print(json.dumps(out))
+    return 0 if all("error" not in v for v in out.values()) else 1
 
 
 def _cmd_up(args: argparse.Namespace) -> int:
