@@ -38,7 +38,7 @@ class PlannerClient:
             if reply.ok is not None:
                 return reply.ok.payload.to_bytes(), True
             return reply.err.payload.to_bytes(), False
-        raise PlanError(f"{key}: no reply within {self.timeout} s (is the planner running?)")
+        raise PlanError(f"{key}: no reply (none within {self.timeout} s, or no service serves this key yet)")
 
     def plan(self, **fields) -> dict:
         """Send a plan_request (fields as in proto/README.md) and return the plan_reply."""

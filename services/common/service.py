@@ -64,7 +64,7 @@ class Service:
         self._threads: list[threading.Thread] = []
         self._decls: list = []
         self.session = transport.open()
-        self._token = self.session.liveliness().declare_token(keys.alive(robot, name))
+        self._token = None
         self._decls.append(self.session.declare_queryable(keys.health(robot, name), self._on_health))
         log.info("%s up (robot %s, zid %s)", name, robot, self.session.zid())
 
@@ -266,9 +266,17 @@ class Service:
             signal.signal(signal.SIGINT, self.stop)
             signal.signal(signal.SIGTERM, self.stop)
 
+    def ready(self) -> None:
+        """Declare the liveliness token ``darc/<robot>/alive/<name>``: call once every
+        subscription and queryable is declared, so 'alive' means 'ready to serve'."""
+        if self._token is None:
+            self._token = self.session.liveliness().declare_token(keys.alive(self.robot, self.name))
+            log.info("%s ready", self.name)
+
     def run(self) -> None:
-        """Block until SIGINT/SIGTERM or :meth:`stop`."""
+        """Declare readiness, then block until SIGINT/SIGTERM or :meth:`stop`."""
         self.install_signal_handlers()
+        self.ready()
         while not self._stop.wait(0.2):
             pass
 
@@ -282,10 +290,11 @@ class Service:
                 d.undeclare()
             except Exception:
                 pass
-        try:
-            self._token.undeclare()
-        except Exception:
-            pass
+        if self._token is not None:
+            try:
+                self._token.undeclare()
+            except Exception:
+                pass
         self.session.close()
         log.info("%s stopped", self.name)
 

@@ -116,11 +116,14 @@ class CVAESampler:
             torch.set_num_threads(prev)
         return out.numpy().astype(float) + offset
 
-    def generate(self, theta0: np.ndarray, K: int | None = None, rng: np.random.Generator | None = None,
+    def generate(self, theta0: np.ndarray, K: int | None = None, rng: np.random.Generator | int | None = None,
                  s_target: np.ndarray | None = None) -> CandidateSet:
-        """K candidates near ``theta0`` keeping ``s_target`` (default ``f(theta0)``)."""
+        """K candidates near ``theta0`` keeping ``s_target`` (default ``f(theta0)``).
+
+        ``rng`` : a Generator, an int seed (reproducible draw, as the sampler service passes
+        a request's ``seed``) or None. ``K=None`` uses the constructor's ``k``."""
         theta0, K = self._check(theta0, K)
-        rng = rng if rng is not None else np.random.default_rng()
+        rng = np.random.default_rng(rng)  # a Generator is used as is; an int seed or None makes one
         if s_target is None:
             s = self.model.fk(theta0)
         else:

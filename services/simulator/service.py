@@ -147,6 +147,7 @@ def serve(cfg: SimulatorConfig, transport: TransportConfig) -> dict | None:
         put_human = svc.publisher(keys.human(cfg.robot), "human_pose")
         put_episode = svc.publisher(keys.episode(cfg.robot), "episode", express=False)
         svc.subscribe(keys.command(cfg.robot), "command", box.put, inline=True)
+        svc.ready()
         if cfg.wait_for and not wait_for_services(svc, cfg.wait_for, cfg.start_timeout):
             log.error("services %s not up within %.0f s", list(cfg.wait_for), cfg.start_timeout)
             return None

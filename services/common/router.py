@@ -1,0 +1,39 @@
+"""A Zenoh router for multi-host deployments (``deploy/zenoh/router.json5``).
+
+    python -m services.common.router [--zenoh-config FILE] [--listen ENDPOINT]
+
+Runs until SIGINT/SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import threading
+
+from services.common.transport import TransportConfig
+
+log = logging.getLogger(__name__)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="darc router", description="Zenoh router for DARC")
+    p.add_argument("--zenoh-config", default=None)
+    p.add_argument("--listen", action="append", default=None)
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s router %(levelname)s %(message)s")
+    tc = TransportConfig(mode="router", listen=tuple(args.listen or ()) or (() if args.zenoh_config else ("tcp/127.0.0.1:7447",)),
+                         zenoh_config=args.zenoh_config)
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    session = tc.open()
+    log.info("router up, zid %s", session.zid())
+    stop.wait()
+    session.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

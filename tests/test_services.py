@@ -1,0 +1,185 @@
+"""The services as real processes over real Zenoh on loopback: determinism of a lockstep
+episode against the in-process run, the plan queryable (msgpack and JSON), health and
+liveliness, graceful stop, and a router/client deployment on a second local endpoint."""
+
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from services.client import PlanError, PlannerClient
+from services.common.robot import FetchModel
+from services.common.transport import TransportConfig, loopback
+from services.launcher import OFFSET, endpoints
+from services.planner.core import Planner, PlannerConfig
+from services.simulator.episode import THETA_GIVEN, EpisodeConfig, run_episode
+
+PY = sys.executable
+
+
+def free_base_port() -> int:
+    """A base port whose block base+1..base+9 is free on loopback."""
+    for _ in range(200):
+        base = int(np.random.default_rng().integers(20000, 60000) // 10 * 10)
+        ok = True
+        for off in range(1, 10):
+            with socket.socket() as s:
+                try:
+                    s.bind(("127.0.0.1", base + off))
+                except OSError:
+                    ok = False
+                    break
+        if ok:
+            return base
+    raise RuntimeError("no free port block")
+
+
+def start(name: str, base: int, *extra: str, names=("sampler", "predictor", "planner", "simulator")) -> subprocess.Popen:
+    cmd = [PY, "-m", f"services.{name}", *extra, *endpoints(base, name, names)]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+
+
+def stop(p: subprocess.Popen, timeout: float = 10.0) -> int:
+    if p.poll() is None:
+        p.send_signal(signal.SIGINT)
+    try:
+        return p.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        p.wait()
+        raise AssertionError(f"{p.args[2]} did not stop on SIGINT within {timeout} s")
+
+
+def wait_alive(client: PlannerClient, names, timeout: float = 30.0) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if set(names) <= set(client.alive()):
+            return
+        time.sleep(0.2)
+    raise AssertionError(f"services {names} not alive; seen {client.alive()}")
+
+
+@pytest.mark.parametrize("method", ["PO-HU", "pPO-HU"])
+def test_lockstep_episode_over_services_equals_in_process(tmp_path, method):
+    base = free_base_port()
+    trace = tmp_path / "trace.npz"
+    out = subprocess.run([PY, "-m", "services.cli", "up", "--steps", "40", "--seed", "3", "--method", method,
+                          "--base-port", str(base), "--trace", str(trace), "--json", "--timeout", "120",
+                          "--logdir", str(tmp_path / "logs")],
+                         capture_output=True, text=True, timeout=180)
+    assert out.returncode == 0, out.stdout + out.stderr + "".join(p.read_text() for p in (tmp_path / "logs").glob("*.log"))
+    res = json.loads(out.stdout)
+    ref = run_episode(EpisodeConfig(scenario="A", steps=40, seed=3, planner=PlannerConfig(method=method)))
+    tr = np.load(trace)
+    assert res["steps"] == 40 and res["missed"] == 0
+    np.testing.assert_allclose(tr["u_applied"], ref.u, rtol=0, atol=1e-9)
+    assert abs(res["total_cost"] - ref.total_cost) <= 1e-9 * max(1.0, ref.total_cost)
+    assert abs(res["tracking_error"] - ref.tracking_error) < 1e-9
+    assert all(c == 0 for c in res["exit_codes"].values())
+
+
+@pytest.fixture(scope="module")
+def planner_services():
+    base = free_base_port()
+    names = ("sampler", "predictor", "planner")
+    procs = {n: start(n, base, names=names) for n in names}
+    client = PlannerClient(robot="fetch", connect=[loopback(base + OFFSET[n]) for n in names], timeout=5.0)
+    try:
+        wait_alive(client, names)
+        yield client, procs
+    finally:
+        client.close()
+        codes = {n: stop(p) for n, p in procs.items()}
+        assert codes == {n: 0 for n in names}, codes
+
+
+def reference_window(H=8):
+    s0 = FetchModel().fk(np.array(THETA_GIVEN))
+    return s0 + np.linspace(0, 0.05, H + 1)[:, None] * np.array([1.0, 0.5, 0.2, 0, 0, 0])
+
+
+def test_plan_queryable_msgpack_equals_in_process(planner_services):
+    client, _ = planner_services
+    rng = np.random.default_rng(0)
+    theta0 = np.array(THETA_GIVEN)
+    cand = theta0 + rng.normal(0, 0.02, (7, 8))
+    win = reference_window()
+    rep = client.plan(id="t1", theta0=theta0, base=[0.1, -0.2, 0.0], reference=win, candidates=cand, method="PO-HU")
+    ref = Planner(PlannerConfig(method="PO-HU")).plan(theta0, np.array([0.1, -0.2]), win, candidates=cand)
+    assert rep["id"] == "t1" and rep["index"] == ref.index
+    np.testing.assert_allclose(rep["J_star"], ref.J_star, rtol=1e-12)
+    np.testing.assert_allclose(rep["u"], ref.u, rtol=1e-12, atol=1e-12)
+    assert rep["u_seq"].shape == (8, 9)
+    # defaults: H and method of the planner's config, candidates from the sampler
+    rep2 = client.plan(theta0=theta0, base=[0.0, 0.0, 0.0], reference=reference_window(8), H=8)
+    assert rep2["method"] == "PO-HU" and len(rep2["J_star"]) == 21  # theta0 + 20 from the sampler
+
+
+def test_plan_queryable_json_and_errors(planner_services):
+    client, _ = planner_services
+    theta0 = list(THETA_GIVEN)
+    win = reference_window(4).tolist()
+    rep = client.plan_json({"theta0": theta0, "base": [0, 0, 0], "reference": win, "H": 4, "method": "NPO-HU"})
+    assert rep["kind"] == "plan_reply" and len(rep["u"]) == 9 and len(rep["u_seq"]) == 4
+    bad = client.plan_json({"theta0": theta0[:3], "base": [0, 0, 0]})
+    assert bad["kind"] == "error" and "plan_request.theta0: expected shape (8,) but found (3,)" in bad["error"]
+    nan = client.plan_json('{"theta0": [0,0,0,0,0,0,0,0], "base": [0, 0, 1e999]}')  # JSON Infinity
+    assert nan["kind"] == "error"
+    with pytest.raises(ValueError, match="reference: expected shape"):  # checked before sending
+        client.plan(theta0=np.array(THETA_GIVEN), base=np.zeros(3), reference=reference_window(3), H=8)
+    with pytest.raises(PlanError, match=r"reference: expected shape \(9, 6\) for H = 8"):  # by the planner's default H
+        client.plan(theta0=np.array(THETA_GIVEN), base=np.zeros(3), reference=reference_window(3))
+    h = client.health("planner")
+    assert h["rejected"] >= 3 and h["rejected_by_reason"].get("shape", 0) >= 1 and "expected" in h["last_error"]
+
+
+def test_health_and_liveliness(planner_services):
+    client, _ = planner_services
+    assert {"planner", "predictor", "sampler"} <= set(client.alive())
+    for name in ("planner", "predictor", "sampler"):
+        h = client.health(name)
+        assert h["service"] == name and h["version"] and h["uptime_s"] > 0 and h["state"] in ("ok", "degraded")
+
+
+def test_cli_plan_command(planner_services):
+    client, procs = planner_services
+    base_eps = [a for i, a in enumerate(procs["planner"].args) if i and procs["planner"].args[i - 1] == "--listen"]
+    req = json.dumps({"theta0": list(THETA_GIVEN), "base": [0, 0, 0], "reference": reference_window(2).tolist(),
+                      "H": 2, "method": "NPO-NHU"})
+    out = subprocess.run([PY, "-m", "services.cli", "plan", "--json", req, "--connect", base_eps[0]],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    rep = json.loads(out.stdout)
+    assert rep["kind"] == "plan_reply" and rep["method"] == "NPO-NHU" and len(rep["J_star"]) == 1
+
+
+def test_router_and_clients_on_a_second_endpoint(tmp_path):
+    """deploy/zenoh/router.json5 + client.json5: a router on its own endpoint, sampler and
+    planner as Zenoh clients of it, a plan query through the router."""
+    port = free_base_port() + 7
+    router = subprocess.Popen([PY, "-m", "services.common.router", "--zenoh-config", "deploy/zenoh/router.json5",
+                               "--listen", loopback(port)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                              start_new_session=True)
+    procs = []
+    try:
+        time.sleep(0.5)
+        for name in ("sampler", "planner"):
+            procs.append(subprocess.Popen([PY, "-m", f"services.{name}", "--zenoh-config", "deploy/zenoh/client.json5",
+                                           "--connect", loopback(port)], stdout=subprocess.PIPE,
+                                          stderr=subprocess.STDOUT, text=True, start_new_session=True))
+        tc = TransportConfig(zenoh_config="deploy/zenoh/client.json5", connect=(loopback(port),))
+        with PlannerClient(transport=tc, timeout=5.0) as client:
+            wait_alive(client, ("sampler", "planner"))
+            rep = client.plan(theta0=np.array(THETA_GIVEN), base=np.zeros(3), reference=reference_window(8))
+            assert len(rep["J_star"]) == 21
+    finally:
+        codes = [stop(p) for p in procs]
+        stop(router)
+    assert codes == [0, 0]
