@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml | $(BIN)/python
 install: $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/darc run --scenario A --method PO-HU --steps 500
+	$(BIN)/darc up --scenario A --method PO-HU --steps 500
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

@@ -44,6 +44,21 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
+    if args.target == "loop":
+        from services.launcher import bench_loop
+
+        res = bench_loop(rate=args.rate, seconds=args.seconds, method=args.method, base_port=args.base_port,
+                         generator=args.generator)
+        print(json.dumps(res) if args.json else
+              f"{res['rate_hz']:g} Hz, {res['steps']} steps: missed {res['missed']}, state->command "
+              f"p50 {res['p50_ms']:.2f} ms, p99 {res['p99_ms']:.2f} ms")
+        return 0 if res.get("ok", True) else 1
+    if args.target == "pool":
+        from services.planner.bench import bench_pool
+
+        res = bench_pool()
+        print(json.dumps(res) if args.json else json.dumps(res, indent=1))
+        return 0
     if args.target == "planner":
         from services.planner.bench import bench_planner
 
@@ -94,7 +109,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=_cmd_run)
 
     b = sub.add_parser("bench", help="benchmarks")
-    b.add_argument("target", choices=("planner",))
+    b.add_argument("target", choices=("planner", "loop", "pool"))
+    b.add_argument("--rate", type=float, default=100.0, help="loop: realtime rate (Hz)")
+    b.add_argument("--seconds", type=float, default=60.0, help="loop: duration")
+    b.add_argument("--method", default="PO-HU", help="loop: planner method")
+    b.add_argument("--generator", default="nullspace", help="loop: sampler generator")
+    b.add_argument("--base-port", type=int, default=7450)
     b.add_argument("--json", action="store_true")
     b.add_argument("--repeats", type=int, default=300)
     b.add_argument("--evaluator", choices=("compiled", "numpy"), default="compiled")

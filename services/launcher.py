@@ -95,6 +95,39 @@ class Launcher:
         return codes
 
 
+def up_namespace(**kw) -> argparse.Namespace:
+    """The ``darc up`` arguments with defaults, overridden by ``kw``."""
+    p = argparse.ArgumentParser()
+    add_args(p)
+    a = p.parse_args([])
+    for k, v in kw.items():
+        if not hasattr(a, k):
+            raise ValueError(f"{k}: not a darc up option")
+        setattr(a, k, v)
+    return a
+
+
+def bench_loop(rate: float = 100.0, seconds: float = 60.0, method: str = "PO-HU", base_port: int = 7450,
+               generator: str = "nullspace") -> dict:
+    """All services as processes, realtime simulator at ``rate``: state published -> command
+    received latency and missed steps (``darc bench loop``)."""
+    import contextlib
+    import io
+
+    steps = int(round(rate * seconds))
+    a = up_namespace(clock="realtime", rate=rate, steps=steps, method=method, base_port=base_port, json=True,
+                     generator=generator, timeout=seconds * 3 + 120)
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        code = run(a)
+    if code != 0:
+        return {"rate_hz": rate, "steps": 0, "missed": steps, "p50_ms": float("nan"), "p99_ms": float("nan"),
+                "ok": False, "error": f"darc up exited {code}"}
+    res = json.loads(buf.getvalue())
+    return {"rate_hz": rate, "steps": res["steps"], "missed": res["missed"], "p50_ms": res.get("latency_p50_ms"),
+            "p99_ms": res.get("latency_p99_ms"), "method": method, "generator": generator, "ok": True}
+
+
 def run(a: argparse.Namespace) -> int:
     import zenoh
 

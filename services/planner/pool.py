@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 import threading
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import replace
 
 import numpy as np
@@ -106,8 +106,10 @@ def plan_reply(base: PlannerConfig, req: dict, forecast: dict | None, generator,
 
 
 class PlanPool:
-    """Worker pool for plan requests: ``kind`` 'thread' (the queryable's threads evaluate in
-    place) or 'process' (a ProcessPoolExecutor of ``size`` processes)."""
+    """Worker pool for plan requests: ``kind`` 'thread' (``size`` threads; Pinocchio holds the
+    GIL, the numba kernels release it) or 'process' (``size`` processes). A request's candidate
+    set is evaluated by one worker in one batched call (splitting a set over workers measured
+    slower: ``darc bench pool``)."""
 
     def __init__(self, kind: str, size: int, base: PlannerConfig, generator):
         if kind not in ("thread", "process"):
@@ -115,12 +117,10 @@ class PlanPool:
         if size < 1:
             raise DarcValueError(f"workers: expected >= 1 but found {size}")
         self.kind, self.size, self.base, self.generator = kind, size, base, generator
-        self._ex = ProcessPoolExecutor(max_workers=size) if kind == "process" else None
+        self._ex = ProcessPoolExecutor(max_workers=size) if kind == "process" else ThreadPoolExecutor(max_workers=size)
 
     def plan(self, req: dict, forecast: dict | None) -> dict:
-        submit = self._ex.submit if self._ex is not None else None
-        return plan_reply(self.base, req, forecast, self.generator, submit)
+        return plan_reply(self.base, req, forecast, self.generator, self._ex.submit)
 
     def close(self) -> None:
-        if self._ex is not None:
-            self._ex.shutdown(cancel_futures=True)
+        self._ex.shutdown(cancel_futures=True)
