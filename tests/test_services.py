@@ -183,3 +183,43 @@ def test_router_and_clients_on_a_second_endpoint(tmp_path):
         codes = [stop(p) for p in procs]
         stop(router)
     assert codes == [0, 0]
+
+
+def test_realtime_deadman_stops_the_robot(tmp_path):
+    """Realtime clock: a command source that stops mid-episode; within 2 periods the simulator
+    applies zero velocity and counts the steps without a fresh command."""
+    import zenoh
+
+    from proto import codec, keys
+    from proto.schema import SCHEMA_VERSION
+
+    base = free_base_port()
+    trace = tmp_path / "rt.npz"
+    port = base + OFFSET["simulator"]
+    sim = subprocess.Popen([PY, "-m", "services.simulator", "--clock", "realtime", "--rate", "20", "--steps", "60",
+                            "--wait-for", "", "--plant", "kinematic", "--trace", str(trace), "--listen", loopback(port)],
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    session = zenoh.open(TransportConfig(connect=(loopback(port),)).to_zenoh())
+    pub = session.declare_publisher(keys.command("fetch"))
+    u = [0.2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    theta = list(THETA_GIVEN)
+
+    def on_state(sample):
+        msg = codec.decode(sample.payload.to_bytes(), "robot_state")
+        if msg["step"] < 20:  # then the 'planner' dies
+            pub.put(codec.encode({"v": SCHEMA_VERSION, "kind": "command", "step": msg["step"], "t": msg["t"], "u": u,
+                                  "theta_bar": theta, "J_star": 0.0, "method": "NPO-HU"}))
+
+    sub = session.declare_subscriber(keys.state("fetch"), on_state)
+    try:
+        out, _ = sim.communicate(timeout=60)
+    finally:
+        sub.undeclare()
+        session.close()
+    assert sim.returncode == 0, out
+    tr = np.load(trace)
+    ua = tr["u_applied"]
+    assert len(ua) == 60
+    moving = np.flatnonzero(np.abs(ua[:, 0]) > 0)
+    assert len(moving) >= 10 and moving.max() <= 21  # nothing applied beyond 2 periods after the last command
+    assert np.all(ua[23:] == 0.0)
