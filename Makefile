@@ -12,6 +12,7 @@ $(BIN)/python:
 $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[test]'
+	$(BIN)/rerun analytics disable > /dev/null 2>&1 || true  # no usage data from the Rerun CLI
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -128,6 +128,8 @@ SCHEMAS: dict[str, tuple[Field, ...]] = {
         F("J_star", "f64", doc="expected cost of the chosen candidate"),
         F("method", "str", choices=METHOD_NAMES),
         F("degraded", "bool", required=False, doc="running without a sampler or predictor"),
+        F("candidates", "f64", ("N", 8), "rad", required=False, doc="the evaluated candidate set (for viewers)"),
+        F("J_candidates", "f64", ("N",), required=False, doc="J* of every candidate"),
         F("note", "str", required=False),
         F("timings", "map", required=False, unit="ms"),
     ),

@@ -50,6 +50,10 @@ def service_args(name: str, a: argparse.Namespace) -> list[str]:
             out += ["--rate", str(a.rate)]
         if a.trace:
             out += ["--trace", a.trace]
+        if a.record:
+            out += ["--rerun", a.record]
+        if a.spawn:
+            out += ["--rerun-spawn"]
         return common + out
     if name == "planner":
         return common + ["--seed", str(a.seed), "--method", a.method, "-H", str(a.horizon), "--q", str(a.q),
@@ -222,6 +226,8 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=None, help="TOML file with per-service tables")
     p.add_argument("--base-port", type=int, default=7450)
     p.add_argument("--trace", default=None, help="simulator writes per-step arrays to this .npz")
+    p.add_argument("--record", default=None, metavar="FILE.rrd", help="record the episode for Rerun")
+    p.add_argument("--spawn", action="store_true", help="stream the episode to a spawned Rerun viewer")
     p.add_argument("--logdir", default=None)
     p.add_argument("--timeout", type=float, default=0.0, help="give up after this many seconds (0: never)")
     p.add_argument("--keep", action="store_true", help="keep the services up after the episode until Ctrl-C")

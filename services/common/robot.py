@@ -238,6 +238,34 @@ class FetchModel:
         """Euler-rate Jacobian ``J(theta)``: (8,) -> (6, 8) or (N, 8) -> (N, 6, 8)."""
         return self.fk_jacobian(theta, data)[1]
 
+    def link_placements(self, theta: np.ndarray, base_xy=(0.0, 0.0)) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """World pose ``(R (3, 3), p (3,))`` of every URDF link for one configuration.
+
+        theta : (8,) with the torso at the model's height and the wheels at zero; the base at
+        ``base_xy`` (the heading is theta[0]).
+        """
+        th, _ = self._check_theta(theta)
+        th = th[0]
+        fm = self.full_model
+        q = pin.neutral(fm)
+        q[fm.idx_qs[fm.getJointId("torso_lift_joint")]] = self.torso
+        q[fm.idx_qs[fm.getJointId("root_joint")]] = th[0]
+        for name, val in zip(ARM_JOINTS, th[1:]):
+            j = fm.joints[fm.getJointId(name)]
+            if j.nq == 1:
+                q[j.idx_q] = val
+            else:
+                q[j.idx_q], q[j.idx_q + 1] = math.cos(val), math.sin(val)
+        data = fm.createData()
+        pin.framesForwardKinematics(fm, data, q)
+        off = np.array([base_xy[0], base_xy[1], 0.0])
+        out = {}
+        for fid, fr in enumerate(fm.frames):
+            if fr.type == pin.FrameType.BODY:
+                M = data.oMf[fid]
+                out[fr.name] = (M.rotation.copy(), M.translation + off)
+        return out
+
     def clip_theta(self, theta: np.ndarray, phi_ref: float | np.ndarray = 0.0) -> np.ndarray:
         """Clip bounded joints to their limits (continuous joints and phi are left alone)."""
         th = np.array(theta, dtype=float)

@@ -39,7 +39,8 @@ class PlannerServiceConfig:
     """robot : key prefix. seed : episode seed (candidate draws). Planner settings as
     :class:`~services.planner.core.PlannerConfig`. sampler_timeout, forecast_timeout : seconds
     to wait for a sampler reply and for the forecast of the current step. pool, workers : the
-    plan queryable's worker pool ('thread' or 'process', size) — see ``darc bench pool``."""
+    plan queryable's worker pool ('thread' or 'process', size) — see ``darc bench pool``.
+    publish_candidates : put the candidate set and its J* in every command (for viewers)."""
 
     robot: str = "fetch"
     seed: int = 0
@@ -61,6 +62,7 @@ class PlannerServiceConfig:
     forecast_timeout: float = 2.0
     pool: str = "thread"
     workers: int = 1
+    publish_candidates: bool = True
 
     def planner(self) -> PlannerConfig:
         names = {f.name for f in fields(PlannerConfig)}
@@ -184,9 +186,12 @@ def serve(cfg: PlannerServiceConfig, transport: TransportConfig, ready: threadin
                 svc.degraded_reason = ""
             timings = {k2: v * 1e3 for k2, v in res.timings.items()}
             timings["wait_forecast"] = (t1 - t0) * 1e3
-            put_cmd({"step": k, "t": msg["t"], "u": res.u, "theta_bar": res.theta_bar,
-                     "J_star": float(res.J_star[res.index]), "method": pc.method, "degraded": degraded,
-                     "note": "; ".join(notes), "timings": timings})
+            cmd = {"step": k, "t": msg["t"], "u": res.u, "theta_bar": res.theta_bar,
+                   "J_star": float(res.J_star[res.index]), "method": pc.method, "degraded": degraded,
+                   "note": "; ".join(notes), "timings": timings}
+            if cfg.publish_candidates:
+                cmd["candidates"], cmd["J_candidates"] = res.candidates, res.J_star
+            put_cmd(cmd)
 
         def on_plan(msg: dict):
             with inputs.cv:

@@ -121,6 +121,7 @@ class Simulation:
         self.U = np.zeros((T, NU))
         self.E = np.zeros((T, NPOSE))
         self.C = np.zeros(T)
+        self.terms = np.zeros((T, 3))  # tracking, control, pose terms of eq. (20)
         self.EE = np.zeros((T + 1, NPOSE))
         self.TH = np.zeros((T + 1, NTHETA))
         self.t = 0
@@ -153,7 +154,8 @@ class Simulation:
         e = pose_error(self.state.ee, self.r[t + 1])
         dth = theta_bar - theta
         dth[self.model.limits.continuous] = wrap_angle(dth[self.model.limits.continuous])
-        self.C[t] = e @ self.Q @ e + applied @ self.R @ applied + self.kappa * dth @ dth
+        self.terms[t] = (e @ self.Q @ e, applied @ self.R @ applied, self.kappa * dth @ dth)
+        self.C[t] = self.terms[t].sum()
         self.U[t], self.E[t], self.EE[t + 1], self.TH[t + 1] = applied, e, self.state.ee, self.state.theta
         self.saturated += int(self.state.saturated)
         self.t += 1

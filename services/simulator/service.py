@@ -39,7 +39,8 @@ class SimulatorConfig:
     plant : kinematic or pybullet (gui for a window). wait_for : services whose liveliness
     tokens must be up before the episode starts. q_weight, r_weight, kappa : weights of the
     cost of eq. (20); alpha, sigma_std, sigma_is_std : the human model (DESIGN decision 4).
-    trace : write the per-step arrays (commands, costs, poses) to this .npz at the end."""
+    trace : write the per-step arrays (commands, costs, poses) to this .npz at the end.
+    rerun : record the episode to this .rrd; rerun_spawn : stream it to a spawned viewer."""
 
     robot: str = "fetch"
     scenario: str = "A"
@@ -54,6 +55,8 @@ class SimulatorConfig:
     gui: bool = False
     wait_for: tuple = ("planner", "predictor")
     trace: str = ""
+    rerun: str = ""
+    rerun_spawn: bool = False
     start_timeout: float = 60.0
     q_weight: float = 1500.0
     r_weight: float = 1.0
@@ -141,12 +144,21 @@ def serve(cfg: SimulatorConfig, transport: TransportConfig) -> dict | None:
     plant = make_plant(cfg, model)
     sim = Simulation(cfg.episode(), model, plant)
     box = CommandBox()
+    viz = None
+    forecasts: dict[int, np.ndarray] = {}
+    if cfg.rerun or cfg.rerun_spawn:
+        from services.viz.rerun_log import RerunLogger
+
+        viz = RerunLogger(model, path=cfg.rerun or None, spawn=cfg.rerun_spawn)
     with Service("simulator", cfg.robot, transport) as svc:
         svc.install_signal_handlers()
         put_state = svc.publisher(keys.state(cfg.robot), "robot_state")
         put_human = svc.publisher(keys.human(cfg.robot), "human_pose")
         put_episode = svc.publisher(keys.episode(cfg.robot), "episode", express=False)
         svc.subscribe(keys.command(cfg.robot), "command", box.put, inline=True)
+        if viz is not None:
+            svc.subscribe(keys.forecast(cfg.robot), "forecast",
+                          lambda m: forecasts.__setitem__(m["step"], m["poses"]), inline=True)
         svc.ready()
         if cfg.wait_for and not wait_for_services(svc, cfg.wait_for, cfg.start_timeout):
             log.error("services %s not up within %.0f s", list(cfg.wait_for), cfg.start_timeout)
@@ -189,6 +201,14 @@ def serve(cfg: SimulatorConfig, transport: TransportConfig) -> dict | None:
                 sim.apply(cmd["u"], cmd["theta_bar"])
             else:
                 sim.apply(None, None)
+            if viz is not None:
+                tr, ctl, pose = sim.terms[k]
+                viz.log_step(k, st.theta, st.base, r, st.ee,
+                             cost_terms={"tracking": tr, "control": ctl, "pose": pose, "total": tr + ctl + pose},
+                             forecast=forecasts.pop(k, None),
+                             candidates=cmd.get("candidates") if cmd else None,
+                             J_candidates=cmd.get("J_candidates") if cmd else None,
+                             chosen=cmd["theta_bar"] if cmd else None, J_best=cmd["J_star"] if cmd else None)
         lat = np.array([box.by_step[k] - published[k] for k in published if k in box.by_step]) * 1e3
         summary = {"scenario": cfg.scenario, "seed": cfg.seed, "steps": sim.t, "total_cost": sim.total_cost(),
                    "tracking_error": sim.tracking_error(), "saturated_steps": sim.saturated,
@@ -206,6 +226,8 @@ def serve(cfg: SimulatorConfig, transport: TransportConfig) -> dict | None:
         log.info("episode: %s", summary)
         if hasattr(plant, "close"):
             plant.close()
+        if viz is not None:
+            viz.close()
         sim_result = sim.result()
         if cfg.trace:
             np.savez(cfg.trace, u_applied=sim_result.u, u_commanded=commanded[: sim.t], cost=sim_result.cost,
@@ -229,13 +251,15 @@ def main(argv=None) -> int:
     p.add_argument("--wait-for", dest="wait_for", type=lambda s: tuple(x for x in s.split(",") if x))
     p.add_argument("--q", dest="q_weight", type=float)
     p.add_argument("--trace", help="write per-step arrays to this .npz")
+    p.add_argument("--rerun", help="record the episode to this .rrd file")
+    p.add_argument("--rerun-spawn", dest="rerun_spawn", action="store_true", default=None, help="stream to a Rerun viewer")
     p.add_argument("-v", "--verbose", action="store_true")
     add_transport_args(p)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s simulator %(levelname)s %(message)s")
     over = {k: getattr(args, k) for k in ("robot", "scenario", "steps", "seed", "eta", "clock", "rate_hz", "plant",
-                                          "gui", "wait_for", "q_weight", "trace")}
+                                          "gui", "wait_for", "q_weight", "trace", "rerun", "rerun_spawn")}
     cfg = from_file_and_args(SimulatorConfig, args.config, "simulator", over)
     summary = serve(cfg, transport_from_args(args, "simulator"))
     if summary is None:
