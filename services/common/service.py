@@ -240,6 +240,25 @@ class Service:
                 raise QueryFailed(f"{key}: error reply") from None
         raise QueryFailed(f"{key}: no reply within {timeout} s")
 
+    def watch_alive(self, service: str) -> threading.Event:
+        """An Event that is set while ``service``'s liveliness token is up (Zenoh liveliness
+        subscriber with history: a killed process's token goes when its session's links close)."""
+        flag = threading.Event()
+
+        def on_token(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.PUT:
+                if not flag.is_set():
+                    log.info("%s: %s is up", self.name, service)
+                flag.set()
+            else:
+                if flag.is_set():
+                    log.warning("%s: %s went away", self.name, service)
+                flag.clear()
+
+        self._decls.append(self.session.liveliness().declare_subscriber(keys.alive(self.robot, service), on_token,
+                                                                        history=True))
+        return flag
+
     # ------------------------------------------------------------------ lifecycle
     def _start(self, fn, name: str) -> None:
         t = threading.Thread(target=fn, name=name, daemon=True)

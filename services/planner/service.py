@@ -72,10 +72,14 @@ class PlannerServiceConfig:
 
 
 class RemoteGenerator:
-    """Candidate generator that asks the sampler service (same contract as the in-process ones)."""
+    """Candidate generator that asks the sampler service (same contract as the in-process ones).
 
-    def __init__(self, svc: Service, robot: str, timeout: float):
+    While the sampler's liveliness token is down (``alive`` cleared) it does not wait for a
+    reply: the set is theta0 alone at once, marked as a fallback."""
+
+    def __init__(self, svc: Service, robot: str, timeout: float, alive: threading.Event | None = None):
         self.svc, self.robot, self.timeout = svc, robot, timeout
+        self.alive = alive
         self.available = True
         self._n = 0
 
@@ -83,6 +87,8 @@ class RemoteGenerator:
         seed = int(rng) if isinstance(rng, (int, np.integer)) else int(np.random.default_rng(rng).integers(2**31))
         self._n += 1
         try:
+            if self.alive is not None and not self.alive.is_set():
+                raise QueryFailed("no sampler on the network (liveliness token absent)")
             rep = self.svc.query(keys.candidates(self.robot),
                                  {"id": f"{self.svc.name}-{self._n}", "theta0": theta0, "k": int(K), "seed": seed},
                                  "candidate_request", "candidate_reply", timeout=self.timeout)
@@ -121,12 +127,14 @@ class Inputs:
             self.human = (self.human + [msg])[-2:]
             self.cv.notify_all()
 
-    def wait_forecast(self, step: int, timeout: float, stopping) -> dict | None:
+    def wait_forecast(self, step: int, timeout: float, stopping, alive: threading.Event | None = None) -> dict | None:
+        """The forecast of ``step``; None after ``timeout`` or at once while the predictor's
+        liveliness token is down."""
         end = time.monotonic() + timeout
         with self.cv:
             while step not in self.forecasts:
                 left = end - time.monotonic()
-                if left <= 0 or stopping():
+                if left <= 0 or stopping() or (alive is not None and not alive.is_set()):
                     return None
                 self.cv.wait(min(left, 0.05))
             return self.forecasts[step]
@@ -154,7 +162,8 @@ def serve(cfg: PlannerServiceConfig, transport: TransportConfig, ready: threadin
     inputs = Inputs()
     with Service("planner", cfg.robot, transport) as svc:
         svc.install_signal_handlers()
-        gen = RemoteGenerator(svc, cfg.robot, cfg.sampler_timeout)
+        gen = RemoteGenerator(svc, cfg.robot, cfg.sampler_timeout, alive=svc.watch_alive("sampler"))
+        predictor_alive = svc.watch_alive("predictor")
         planner = Planner(pc, model=model, generator=gen, seed=cfg.seed)
         put_cmd = svc.publisher(keys.command(cfg.robot), "command")
         pool = PlanPool(cfg.pool, cfg.workers, pc, generator=gen)
@@ -162,7 +171,7 @@ def serve(cfg: PlannerServiceConfig, transport: TransportConfig, ready: threadin
         def on_state(msg: dict) -> None:
             k = msg["step"]
             t0 = time.perf_counter()
-            fc = inputs.wait_forecast(k, cfg.forecast_timeout, lambda: svc.stopping)
+            fc = inputs.wait_forecast(k, cfg.forecast_timeout, lambda: svc.stopping, predictor_alive)
             notes = []
             if fc is not None:
                 win = window_from_forecast(fc, pc.H)
@@ -220,12 +229,15 @@ def main(argv=None) -> int:
     p.add_argument("--solver", choices=("closed_form", "qp"))
     p.add_argument("--pool", choices=("thread", "process"))
     p.add_argument("--workers", type=int)
+    p.add_argument("--sampler-timeout", dest="sampler_timeout", type=float)
+    p.add_argument("--forecast-timeout", dest="forecast_timeout", type=float)
     p.add_argument("-v", "--verbose", action="store_true")
     add_transport_args(p)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s planner %(levelname)s %(message)s")
-    over = {k: getattr(args, k) for k in ("robot", "seed", "method", "H", "q_weight", "eta", "solver", "pool", "workers")}
+    over = {k: getattr(args, k) for k in ("robot", "seed", "method", "H", "q_weight", "eta", "solver", "pool", "workers",
+                                          "sampler_timeout", "forecast_timeout")}
     cfg = from_file_and_args(PlannerServiceConfig, args.config, "planner", over)
     serve(cfg, transport_from_args(args, "planner"))
     return 0
