@@ -21,20 +21,27 @@ from services.common.errors import DarcValueError
 PAPER_GIVEN = {"x": 0.987, "y": 0.201, "z": 1.105, "roll": 1.266, "pitch": -0.046, "yaw": -0.093}
 
 
+def default_drift(predictor: str) -> str:
+    """DESIGN decision 6, by measurement (darc experiment predictor): forecast-as-mean for the
+    LSTM, the paper's alpha-on-top for the nominal path."""
+    return "mean" if predictor == "lstm" else "add"
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from services.planner.core import PlannerConfig
     from services.simulator.episode import EpisodeConfig, run_episode
 
     pc = PlannerConfig(method=args.method, H=args.horizon, q_weight=args.q, eta=args.eta,
-                       solver=args.solver, evaluator=args.evaluator)
-    cfg = EpisodeConfig(scenario=args.scenario, steps=args.steps, seed=args.seed, planner=pc)
+                       solver=args.solver, evaluator=args.evaluator,
+                       drift=args.drift or default_drift(args.predictor))
+    cfg = EpisodeConfig(scenario=args.scenario, steps=args.steps, seed=args.seed, planner=pc, predictor=args.predictor)
     res = run_episode(cfg)
     out = {"scenario": args.scenario, "method": args.method, "seed": args.seed, "eta": args.eta,
            "H": args.horizon, "Q": f"{args.q} I6", **res.summary()}
     if args.json:
         print(json.dumps(out))
     else:
-        print(f"scenario {args.scenario}_N  method {args.method}  seed {args.seed}  eta {args.eta}  "
+        print(f"scenario {args.scenario}_{'N' if args.predictor == 'nominal' else 'P'}  method {args.method}  seed {args.seed}  eta {args.eta}  "
               f"H {args.horizon}  Q {args.q:g} I6  steps {out['steps']}")
         print(f"total cost C_total (eq. 20): {out['total_cost']:.2f}")
         print(f"mean tracking error: {out['tracking_error_m'] * 1000:.2f} mm")
@@ -59,6 +66,12 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         res = bench_pool()
         print(json.dumps(res) if args.json else json.dumps(res, indent=1))
         return 0
+    if args.target == "predictor":
+        from services.predictor.bench import bench_predictor
+
+        res = bench_predictor(repeats=args.repeats)
+        print(json.dumps(res) if args.json else json.dumps(res, indent=1))
+        return 0
     if args.target == "planner":
         from services.planner.bench import bench_planner
 
@@ -70,6 +83,24 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             print(f"{'N':>5} {'H':>4} {'p50 ms':>9} {'p99 ms':>9}")
             for r in res["results"]:
                 print(f"{r['candidates']:>5} {r['horizon']:>4} {r['p50_ms']:>9.4f} {r['p99_ms']:>9.4f}")
+    return 0
+
+
+def _cmd_experiment(args: argparse.Namespace) -> int:
+    if args.target == "predictor":
+        from services.predictor import drift, evaluate
+
+        res = evaluate.experiment_predictor(seeds=tuple(range(args.seeds)))
+        if not args.no_loop:
+            res["drift_closed_loop"] = drift.compare_drift(seeds=range(args.loop_seeds), steps=args.steps)
+        if args.json:
+            res.pop("markdown", None)
+            print(json.dumps(res, default=float))
+        else:
+            print(evaluate.render_markdown(res))
+            if "drift_closed_loop" in res:
+                print()
+                print(drift.render_markdown(res["drift_closed_loop"]))
     return 0
 
 
@@ -105,11 +136,15 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--q", type=float, default=1500.0, help="Q = q I6")
     r.add_argument("--solver", choices=("closed_form", "qp"), default="closed_form")
     r.add_argument("--evaluator", choices=("compiled", "numpy"), default="compiled")
+    r.add_argument("--predictor", choices=("nominal", "lstm", "constant_velocity", "hold"), default="nominal",
+                   help="reference source: nominal (N experiments) or lstm (P experiments)")
+    r.add_argument("--drift", choices=("add", "mean"), default=None,
+                   help="DESIGN decision 6; default: 'mean' with the LSTM (measured better), 'add' otherwise")
     r.add_argument("--json", action="store_true")
     r.set_defaults(func=_cmd_run)
 
     b = sub.add_parser("bench", help="benchmarks")
-    b.add_argument("target", choices=("planner", "loop", "pool"))
+    b.add_argument("target", choices=("planner", "loop", "pool", "predictor"))
     b.add_argument("--rate", type=float, default=100.0, help="loop: realtime rate (Hz)")
     b.add_argument("--seconds", type=float, default=60.0, help="loop: duration")
     b.add_argument("--method", default="PO-HU", help="loop: planner method")
@@ -119,6 +154,15 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--repeats", type=int, default=300)
     b.add_argument("--evaluator", choices=("compiled", "numpy"), default="compiled")
     b.set_defaults(func=_cmd_bench)
+
+    e = sub.add_parser("experiment", help="regenerate the paper's evaluations")
+    e.add_argument("target", choices=("predictor",))
+    e.add_argument("--json", action="store_true")
+    e.add_argument("--seeds", type=int, default=10, help="predictor: seeds of realised A/B paths")
+    e.add_argument("--loop-seeds", type=int, default=5, help="predictor: closed-loop seeds for the drift comparison")
+    e.add_argument("--steps", type=int, default=500)
+    e.add_argument("--no-loop", action="store_true", help="predictor: skip the closed-loop drift comparison")
+    e.set_defaults(func=_cmd_experiment)
 
     from services.launcher import add_args as add_up_args
 

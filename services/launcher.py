@@ -56,8 +56,9 @@ def service_args(name: str, a: argparse.Namespace) -> list[str]:
             out += ["--rerun-spawn"]
         return common + out
     if name == "planner":
+        drift = a.drift or ("mean" if a.backend == "lstm" else "add")
         return common + ["--seed", str(a.seed), "--method", a.method, "-H", str(a.horizon), "--q", str(a.q),
-                         "--eta", str(a.eta)]
+                         "--eta", str(a.eta), "--drift", drift]
     if name == "predictor":
         return common + ["--backend", a.backend, "--scenario", a.scenario, "--steps", str(a.steps)]
     if name == "sampler":
@@ -219,6 +220,8 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--q", type=float, default=1500.0)
     p.add_argument("--backend", default="nominal", help="predictor backend: nominal, lstm, constant_velocity, hold")
     p.add_argument("--generator", default="nullspace", help="sampler generator: nullspace or cvae")
+    p.add_argument("--drift", choices=("add", "mean"), default=None,
+                   help="DESIGN decision 6; default 'mean' with the LSTM backend, 'add' otherwise")
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--rate", type=float, default=0.0, help="realtime rate (Hz); default 1/dt")
     p.add_argument("--plant", choices=("kinematic", "pybullet"), default="pybullet")

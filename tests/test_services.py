@@ -66,17 +66,19 @@ def wait_alive(client: PlannerClient, names, timeout: float = 30.0) -> None:
     raise AssertionError(f"services {names} not alive; seen {client.alive()}")
 
 
-@pytest.mark.parametrize("method", ["PO-HU", "pPO-HU"])
-def test_lockstep_episode_over_services_equals_in_process(tmp_path, method):
+@pytest.mark.parametrize("method, backend, H", [("PO-HU", "nominal", 8), ("pPO-HU", "nominal", 8), ("PO-HU", "lstm", 4)])
+def test_lockstep_episode_over_services_equals_in_process(tmp_path, method, backend, H):
     base = free_base_port()
     trace = tmp_path / "trace.npz"
     out = subprocess.run([PY, "-m", "services.cli", "up", "--steps", "40", "--seed", "3", "--method", method,
+                          "--backend", backend, "-H", str(H),
                           "--base-port", str(base), "--trace", str(trace), "--json", "--timeout", "120",
                           "--logdir", str(tmp_path / "logs")],
                          capture_output=True, text=True, timeout=180)
     assert out.returncode == 0, out.stdout + out.stderr + "".join(p.read_text() for p in (tmp_path / "logs").glob("*.log"))
     res = json.loads(out.stdout)
-    ref = run_episode(EpisodeConfig(scenario="A", steps=40, seed=3, planner=PlannerConfig(method=method)))
+    pc = PlannerConfig(method=method, H=H, drift="mean" if backend == "lstm" else "add")
+    ref = run_episode(EpisodeConfig(scenario="A", steps=40, seed=3, planner=pc, predictor=backend))
     tr = np.load(trace)
     assert res["steps"] == 40 and res["missed"] == 0
     np.testing.assert_allclose(tr["u_applied"], ref.u, rtol=0, atol=1e-9)

@@ -74,7 +74,11 @@ class PlannerConfig:
     H : planning horizon. dt : control period (s). tau : time (s) over which the pose change
     ``theta_bar* - theta0`` is commanded (Algorithm 1, line 13). include_current : add theta0
     itself to the candidate set, so pose optimisation can always choose to stay (the paper
-    leaves this open; with False the planner must switch to a sampled pose). evaluator : ``compiled``
+    leaves this open; with False the planner must switch to a sampled pose). drift : how the
+    human's mean drift alpha enters (DESIGN decision 6): 'add' subtracts D alpha from every
+    reference increment (the paper; right for the nominal path), 'mean' treats the reference as
+    the mean path already (a forecast that learned the drift) and zeroes alpha, keeping Sigma.
+    evaluator : ``compiled``
     (numba kernel) or ``numpy``. solver : ``closed_form`` (eq. (9)) or ``qp`` (CasADi QP with
     the robot's velocity limits for the chosen candidate).
     """
@@ -94,6 +98,7 @@ class PlannerConfig:
     evaluator: str = "compiled"
     solver: str = "closed_form"
     include_current: bool = True
+    drift: str = "add"
 
     def __post_init__(self):
         get_method(self.method)
@@ -104,6 +109,8 @@ class PlannerConfig:
                 raise DarcValueError(f"{name}: expected a finite value > 0 but found {v}")
         if self.evaluator not in riccati.EVALUATORS:
             raise DarcValueError(f"evaluator: expected one of {sorted(riccati.EVALUATORS)} but found {self.evaluator!r}")
+        if self.drift not in ("add", "mean"):
+            raise DarcValueError(f"drift: expected 'add' or 'mean' but found {self.drift!r}")
         if self.solver not in ("closed_form", "qp"):
             raise DarcValueError(f"solver: expected 'closed_form' or 'qp' but found {self.solver!r}")
         if not (np.isfinite(self.eta) and self.eta >= 0):
@@ -203,7 +210,12 @@ class Planner:
         self.seed = int(seed)
         self.weights = weights or config.weights()
         self.dist_true = disturbance or config.disturbance()
-        self.dist = self.dist_true if self.method.human_uncertainty else Disturbance.none()
+        if not self.method.human_uncertainty:
+            self.dist = Disturbance.none()
+        elif config.drift == "mean":
+            self.dist = Disturbance(alpha=np.zeros_like(self.dist_true.alpha), Sigma=self.dist_true.Sigma, D=self.dist_true.D)
+        else:
+            self.dist = self.dist_true
         self._Rinv = np.linalg.inv(self.weights.R)
         self._evaluate = riccati.EVALUATORS[config.evaluator]
         self._DSD = np.ascontiguousarray(self.dist.D @ self.dist.Sigma @ self.dist.D.T)

@@ -58,6 +58,7 @@ class PlannerServiceConfig:
     evaluator: str = "compiled"
     solver: str = "closed_form"
     include_current: bool = True
+    drift: str = "add"
     sampler_timeout: float = 2.0
     forecast_timeout: float = 2.0
     pool: str = "thread"
@@ -229,6 +230,7 @@ def main(argv=None) -> int:
     p.add_argument("--solver", choices=("closed_form", "qp"))
     p.add_argument("--pool", choices=("thread", "process"))
     p.add_argument("--workers", type=int)
+    p.add_argument("--drift", choices=("add", "mean"), help="DESIGN decision 6 ('mean' with the LSTM)")
     p.add_argument("--sampler-timeout", dest="sampler_timeout", type=float)
     p.add_argument("--forecast-timeout", dest="forecast_timeout", type=float)
     p.add_argument("-v", "--verbose", action="store_true")
@@ -237,7 +239,7 @@ def main(argv=None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s planner %(levelname)s %(message)s")
     over = {k: getattr(args, k) for k in ("robot", "seed", "method", "H", "q_weight", "eta", "solver", "pool", "workers",
-                                          "sampler_timeout", "forecast_timeout")}
+                                          "sampler_timeout", "forecast_timeout", "drift")}
     cfg = from_file_and_args(PlannerServiceConfig, args.config, "planner", over)
     serve(cfg, transport_from_args(args, "planner"))
     return 0

@@ -29,13 +29,16 @@ THETA_GIVEN = (0.0, 0.2, -0.18, -0.5, -0.68, -0.24, 0.95, 2.1)
 class EpisodeConfig:
     """scenario : 'A' or 'B'. steps : control steps T. seed : human and candidate seed.
     planner : the planner's settings (method, H, Q, eta, ...); the human model and the cost
-    of eq. (20) use the same alpha, Sigma, Q, R, kappa. theta_init : initial (8,)."""
+    of eq. (20) use the same alpha, Sigma, Q, R, kappa. theta_init : initial (8,).
+    predictor : where the reference comes from: 'nominal' (the known path, the paper's N
+    experiments), 'lstm' (P experiments), 'constant_velocity' or 'hold'."""
 
     scenario: str = "A"
     steps: int = 500
     seed: int = 0
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     theta_init: tuple = THETA_GIVEN
+    predictor: str = "nominal"
 
     def __post_init__(self):
         if not isinstance(self.steps, int) or self.steps < 1:
@@ -189,11 +192,16 @@ def run_episode(cfg: EpisodeConfig, model: FetchModel | None = None, plant: Plan
     sim = Simulation(cfg, model, plant)
     st, r_t = sim.observe()
     T = cfg.steps
+    from services.predictor.forecast import make_predictor
+
+    predictor = make_predictor(cfg.predictor, nominal=sim.nominal, **({"horizon": pc.H} if cfg.predictor == "nominal" else {}))
     Jb = np.empty(T)
     tim = np.empty(T)
     exceeded = 0
     for t in range(T):
-        win = reference_window(sim.nominal, r_t, t, pc.H)
+        fc = predictor.forecast(sim.r[max(0, t - 31): t + 1], t)
+        idx = np.minimum(np.arange(pc.H), len(fc.poses) - 1)
+        win = np.vstack([r_t[None], fc.poses[idx]])
         res = planner.plan(st.theta, st.base[:2], win)
         Jb[t] = res.J_star[res.index]
         tim[t] = res.timings["total"]

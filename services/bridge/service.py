@@ -1,0 +1,196 @@
+"""Bridge service: DARC <-> a ROS 2 robot over rmw_zenoh, in place of the simulator.
+
+Reads ``darc/<robot>/cmd`` (command) and, as the ROS 2 node ``darc_bridge``, the topics
+``/joint_states`` (sensor_msgs/JointState), ``/odom`` (nav_msgs/Odometry) and the human handle
+pose (geometry_msgs/PoseStamped, ``/human/handle_pose``). Writes ``darc/<robot>/human`` and
+``darc/<robot>/state`` every period (``rate_hz``) and, to the robot, ``/cmd_vel``
+(geometry_msgs/Twist) and the arm joint velocities (std_msgs/Float64MultiArray,
+``/arm_velocity_controller/commands``). Safety and conversions: :mod:`services.bridge.core`;
+wire format: :mod:`services.bridge.rmw_zenoh`; see ``docs/BRIDGE.md``.
+
+One Zenoh session carries both sides: connect it to the DARC peers and to the ROS 2 Zenoh
+router (``rmw_zenohd``, ``tcp/127.0.0.1:7447`` by default).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+import time
+from dataclasses import dataclass
+
+from proto import keys
+from services.bridge import rmw_zenoh
+from services.bridge.core import BridgeConfig, BridgeCore, arm_velocities_from_u, twist_from_u
+from services.common.config import from_file_and_args
+from services.common.service import Service
+from services.common.transport import TransportConfig, add_transport_args, transport_from_args
+
+log = logging.getLogger(__name__)
+
+TWIST = "geometry_msgs/msg/Twist"
+FLOAT64_ARRAY = "std_msgs/msg/Float64MultiArray"
+JOINT_STATE = "sensor_msgs/msg/JointState"
+ODOMETRY = "nav_msgs/msg/Odometry"
+POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
+
+
+@dataclass(frozen=True)
+class BridgeServiceConfig:
+    """robot : DARC key prefix. rate_hz, deadman_periods, stale_after, human_stale_after,
+    torso : see :class:`services.bridge.core.BridgeConfig`. domain_id : ROS_DOMAIN_ID.
+    distro : humble, jazzy, kilted or rolling (type hashes in key expressions). attachment :
+    'current' (rmw_zenoh >= Jazzy 0.2.4 / Humble 0.1.2 / Rolling 0.6.0) or 'legacy'.
+    node, namespace : the bridge's ROS node. *_topic : ROS topics (fully qualified or relative
+    to the namespace)."""
+
+    robot: str = "fetch"
+    rate_hz: float = 10.0
+    deadman_periods: float = 2.0
+    stale_after: float = 0.0
+    human_stale_after: float = 0.0
+    torso: float = 0.0
+    domain_id: int = 0
+    distro: str = "jazzy"
+    attachment: str = rmw_zenoh.ATTACHMENT_CURRENT
+    node: str = "darc_bridge"
+    namespace: str = "/"
+    cmd_vel_topic: str = "/cmd_vel"
+    arm_topic: str = "/arm_velocity_controller/commands"
+    joint_states_topic: str = "/joint_states"
+    odom_topic: str = "/odom"
+    human_topic: str = "/human/handle_pose"
+
+    def __post_init__(self):
+        if self.distro not in rmw_zenoh.DISTROS:
+            raise ValueError(f"distro: expected one of {sorted(rmw_zenoh.DISTROS)} but found {self.distro!r}")
+        if not 0 <= self.domain_id <= 232:
+            raise ValueError(f"domain_id: expected 0..232 but found {self.domain_id}")
+        self.core()  # validate
+
+    def core(self) -> BridgeConfig:
+        return BridgeConfig(rate_hz=self.rate_hz, deadman_periods=self.deadman_periods, stale_after=self.stale_after,
+                            human_stale_after=self.human_stale_after, torso=self.torso)
+
+
+class BridgeService(Service):
+    """The Service shell, with the bridge's counters (stale, deadman, clipped ...) reported in
+    ``health.rejected_by_reason`` under ``bridge_*`` and ``degraded`` while the state is stale."""
+
+    core: BridgeCore | None = None
+
+    def health(self) -> dict:
+        h = super().health()
+        if self.core is not None:
+            m = dict(h["rejected_by_reason"])
+            m.update({f"bridge_{k}": v for k, v in self.core.counters.as_map().items()})
+            h["rejected_by_reason"] = m
+        return h
+
+
+def serve(cfg: BridgeServiceConfig, transport: TransportConfig, ready: threading.Event | None = None,
+          stop: threading.Event | None = None) -> BridgeCore:
+    """Run the bridge until SIGINT/SIGTERM (or ``stop`` is set); returns the core (counters)."""
+    core = BridgeCore(cfg.core())
+    lock = threading.Lock()
+    with BridgeService("bridge", cfg.robot, transport) as svc:
+        svc.core = core
+        svc.install_signal_handlers()
+        put_state = svc.publisher(keys.state(cfg.robot), "robot_state")
+        put_human = svc.publisher(keys.human(cfg.robot), "human_pose")
+
+        def on_command(msg: dict) -> None:
+            with lock:
+                core.on_command(msg, time.monotonic())
+
+        svc.subscribe(keys.command(cfg.robot), "command", on_command, inline=True)
+
+        node = rmw_zenoh.RosNode(svc.session, cfg.node, cfg.namespace, cfg.domain_id, cfg.distro, cfg.attachment)
+
+        def ros_handler(fn):
+            def handle(msg: dict, _att) -> None:
+                with lock:
+                    fn(msg, time.monotonic())
+                svc.count_in()
+            return handle
+
+        def ros_error(reason: str, text: str) -> None:
+            svc.reject(reason, text)
+
+        twist_pub = node.publisher(cfg.cmd_vel_topic, TWIST)
+        arm_pub = node.publisher(cfg.arm_topic, FLOAT64_ARRAY)
+        node.subscription(cfg.joint_states_topic, JOINT_STATE, ros_handler(core.on_joint_state), on_error=ros_error)
+        node.subscription(cfg.odom_topic, ODOMETRY, ros_handler(core.on_odometry), on_error=ros_error)
+        node.subscription(cfg.human_topic, POSE_STAMPED, ros_handler(core.on_human), on_error=ros_error)
+        log.info("bridge: ROS node %s (domain %d, %s), %s -> %s", node.name, cfg.domain_id, cfg.distro,
+                 twist_pub.key, arm_pub.key)
+        svc.ready()
+        if ready is not None:
+            ready.set()
+        t0 = time.monotonic()
+        period = cfg.core().period
+        next_tick = t0
+        was_stale = False
+        try:
+            while not svc.stopping and not (stop is not None and stop.is_set()):
+                now = time.monotonic()
+                with lock:
+                    tick = core.tick(now, now - t0)
+                twist_pub.publish(twist_from_u(tick.u))
+                arm_pub.publish(arm_velocities_from_u(tick.u))
+                svc.count_out()
+                svc.count_out()
+                if tick.human is not None:
+                    put_human(tick.human)
+                if tick.state is not None:
+                    put_state(tick.state)
+                if tick.stale != was_stale:
+                    svc.degraded_reason = "robot state stale" if tick.stale else ""
+                    (log.warning if tick.stale else log.info)("bridge: robot state %s", "stale: withheld" if tick.stale else "fresh again")
+                    was_stale = tick.stale
+                next_tick += period
+                delay = next_tick - time.monotonic()
+                if delay > 0:
+                    svc.wait(delay)
+                else:
+                    next_tick = time.monotonic()
+            # leave the robot stopped
+            for _ in range(3):
+                twist_pub.publish(twist_from_u([0.0] * 9))
+                arm_pub.publish(arm_velocities_from_u([0.0] * 9))
+                time.sleep(0.02)
+        finally:
+            node.close()
+    return core
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="darc bridge", description=__doc__.splitlines()[0])
+    p.add_argument("--config", help="TOML file with a [bridge] table")
+    p.add_argument("--robot")
+    p.add_argument("--rate", dest="rate_hz", type=float)
+    p.add_argument("--deadman-periods", dest="deadman_periods", type=float)
+    p.add_argument("--stale-after", dest="stale_after", type=float, help="max age (s) of odom/joint states")
+    p.add_argument("--torso", type=float, help="torso height (m) when /joint_states carries none")
+    p.add_argument("--domain-id", dest="domain_id", type=int)
+    p.add_argument("--distro", choices=sorted(rmw_zenoh.DISTROS))
+    p.add_argument("--attachment", choices=(rmw_zenoh.ATTACHMENT_CURRENT, rmw_zenoh.ATTACHMENT_LEGACY))
+    p.add_argument("--node")
+    p.add_argument("--namespace")
+    p.add_argument("--cmd-vel", dest="cmd_vel_topic")
+    p.add_argument("--arm-topic", dest="arm_topic")
+    p.add_argument("--joint-states", dest="joint_states_topic")
+    p.add_argument("--odom", dest="odom_topic")
+    p.add_argument("--human-topic", dest="human_topic")
+    p.add_argument("-v", "--verbose", action="store_true")
+    add_transport_args(p)
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(asctime)s bridge %(levelname)s %(message)s")
+    names = ("robot", "rate_hz", "deadman_periods", "stale_after", "torso", "domain_id", "distro", "attachment",
+             "node", "namespace", "cmd_vel_topic", "arm_topic", "joint_states_topic", "odom_topic", "human_topic")
+    cfg = from_file_and_args(BridgeServiceConfig, args.config, "bridge", {k: getattr(args, k) for k in names})
+    core = serve(cfg, transport_from_args(args, "bridge"))
+    log.info("bridge stopped: %s", core.counters.as_map())
+    return 0

@@ -1,0 +1,518 @@
+"""The bridge: CDR and type hashes against an independent implementation (rosbags) and the
+documented values, rmw_zenoh key expressions / liveliness tokens / attachments against the
+rmw_zenoh design document, the pure conversions and safety logic, and the whole loop over real
+Zenoh on loopback: DARC commands -> bridge -> a stand-in ROS 2 robot (rosbags CDR) that
+integrates them -> JointState/Odometry -> bridge -> DARC robot_state; deadman; stale guard."""
+
+from __future__ import annotations
+
+import math
+import socket
+import struct
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from proto import codec, keys
+from services.bridge import cdr, rmw_zenoh
+from services.bridge.core import (BridgeConfig, BridgeCore, arm_velocities_from_u, arm_vector, base_from_odometry,
+                                  clip_command, human_from_pose_stamped, joints_from_joint_state,
+                                  quaternion_from_rpy, rpy_from_quaternion, twist_from_u, yaw_from_quaternion)
+from services.common.robot import ARM_JOINTS, FetchModel, rpy_from_matrix
+from services.common.transport import TransportConfig, loopback
+
+rosbags = pytest.importorskip("rosbags")
+from rosbags.typesys import Stores, get_typestore  # noqa: E402
+
+TS = get_typestore(Stores.ROS2_JAZZY)
+TS_HUMBLE = get_typestore(Stores.ROS2_HUMBLE)
+TYPES = ["geometry_msgs/msg/Twist", "std_msgs/msg/Float64MultiArray", "sensor_msgs/msg/JointState",
+         "nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped"]
+
+# Documented hashes: std_msgs/String is the example of rmw_zenoh docs/design.md; Twist and
+# JointState as printed by `ros2 topic info -v` on Jazzy.
+DOCUMENTED = {
+    "std_msgs/msg/String": "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18",
+    "geometry_msgs/msg/Twist": "RIHS01_9c45bf16fe0983d80e3cfe750d6835843d265a9a6c46bd2e609fcddde6fb8d2a",
+    "sensor_msgs/msg/JointState": "RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e",
+}
+MODEL = FetchModel()
+
+
+# ============================================================================ CDR / hashes
+def test_type_hashes_match_rosbags_and_documented_values():
+    for t in list(cdr.DEFINITIONS):
+        assert cdr.type_hash(t) == TS.hash_rihs01(t), t
+    for t, h in DOCUMENTED.items():
+        assert cdr.type_hash(t) == h
+
+
+def _ros(typename):
+    return TS.types[typename]
+
+
+def ros_time(t):
+    return _ros("builtin_interfaces/msg/Time")(sec=int(t), nanosec=int((t % 1) * 1e9))
+
+
+def ros_header(t, frame=""):
+    return _ros("std_msgs/msg/Header")(stamp=ros_time(t), frame_id=frame)
+
+
+def ros_pose(p, q):
+    G = "geometry_msgs/msg/"
+    return _ros(G + "Pose")(position=_ros(G + "Point")(x=p[0], y=p[1], z=p[2]),
+                            orientation=_ros(G + "Quaternion")(x=q[0], y=q[1], z=q[2], w=q[3]))
+
+
+def ros_twist(lin, ang):
+    V = _ros("geometry_msgs/msg/Vector3")
+    return _ros("geometry_msgs/msg/Twist")(linear=V(x=lin[0], y=lin[1], z=lin[2]), angular=V(x=ang[0], y=ang[1], z=ang[2]))
+
+
+def ros_joint_state(t, names, pos):
+    return _ros("sensor_msgs/msg/JointState")(header=ros_header(t, "base_link"), name=list(names),
+                                              position=np.array(pos, dtype=float), velocity=np.zeros(len(pos)),
+                                              effort=np.array([], dtype=float))
+
+
+def ros_odometry(t, x, y, yaw):
+    G = "geometry_msgs/msg/"
+    q = (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
+    return _ros("nav_msgs/msg/Odometry")(
+        header=ros_header(t, "odom"), child_frame_id="base_link",
+        pose=_ros(G + "PoseWithCovariance")(pose=ros_pose((x, y, 0.0), q), covariance=np.arange(36, dtype=float)),
+        twist=_ros(G + "TwistWithCovariance")(twist=ros_twist((0.1, 0, 0), (0, 0, 0.2)), covariance=np.zeros(36)))
+
+
+def ros_pose_stamped(t, p, q):
+    return _ros("geometry_msgs/msg/PoseStamped")(header=ros_header(t, "map"), pose=ros_pose(p, q))
+
+
+def test_cdr_decodes_rosbags_bytes_and_encodes_identical_bytes():
+    samples = {
+        "nav_msgs/msg/Odometry": ros_odometry(12.25, 1.5, -2.0, 0.7),
+        "sensor_msgs/msg/JointState": ros_joint_state(3.5, ARM_JOINTS[:3] + ("torso_lift_joint",), [0.1, -0.2, 0.3, 0.15]),
+        "geometry_msgs/msg/PoseStamped": ros_pose_stamped(1.0, (0.5, 0.2, 0.9), (0.0, 0.0, 0.0, 1.0)),
+        "geometry_msgs/msg/Twist": ros_twist((0.3, 0.0, 0.0), (0.0, 0.0, -0.4)),
+    }
+    for t, m in samples.items():
+        raw = bytes(TS.serialize_cdr(m, t))
+        assert raw[:4] == b"\x00\x01\x00\x00"
+        d = cdr.deserialize(t, raw)
+        assert cdr.serialize(t, d) == raw, t
+    d = cdr.deserialize("nav_msgs/msg/Odometry", bytes(TS.serialize_cdr(samples["nav_msgs/msg/Odometry"], "nav_msgs/msg/Odometry")))
+    assert d["child_frame_id"] == "base_link" and d["header"]["stamp"] == {"sec": 12, "nanosec": 250000000}
+    assert d["pose"]["covariance"] == list(range(36)) and d["pose"]["pose"]["position"]["x"] == 1.5
+    # ours -> rosbags
+    u = np.array([0.4, -0.3, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7])
+    tw = TS.deserialize_cdr(cdr.serialize("geometry_msgs/msg/Twist", twist_from_u(u)), "geometry_msgs/msg/Twist")
+    assert (tw.linear.x, tw.linear.y, tw.angular.z) == (0.4, 0.0, -0.3)
+    fa = TS.deserialize_cdr(cdr.serialize("std_msgs/msg/Float64MultiArray", arm_velocities_from_u(u)),
+                            "std_msgs/msg/Float64MultiArray")
+    np.testing.assert_array_equal(fa.data, u[2:])
+    assert fa.layout.dim[0].size == 7
+    # big-endian payloads decode too; garbage is rejected
+    be = b"\x00\x00\x00\x00" + struct.pack(">6d", 1, 2, 3, 4, 5, 6)
+    assert cdr.deserialize("geometry_msgs/msg/Twist", be)["angular"]["z"] == 6.0
+    with pytest.raises(cdr.CdrError):
+        cdr.deserialize("geometry_msgs/msg/Twist", b"\x00\x01\x00\x00" + b"\x00" * 10)
+    with pytest.raises(cdr.CdrError):
+        cdr.deserialize("sensor_msgs/msg/JointState", b"\x00\x01\x00\x00" + b"\xff" * 16)
+
+
+# ============================================================================ rmw_zenoh format
+DOC_HASH = DOCUMENTED["std_msgs/msg/String"]
+
+
+def test_topic_keyexpr_matches_design_doc():
+    s = "std_msgs/msg/String"
+    assert rmw_zenoh.topic_keyexpr(0, "/chatter", s) == f"0/chatter/std_msgs::msg::dds_::String_/{DOC_HASH}"
+    assert rmw_zenoh.topic_keyexpr(0, "/robot1/chatter", s) == f"0/robot1/chatter/std_msgs::msg::dds_::String_/{DOC_HASH}"
+    assert rmw_zenoh.topic_keyexpr(0, "/cmd_vel", "geometry_msgs/msg/Twist", "humble") == \
+        "0/cmd_vel/geometry_msgs::msg::dds_::Twist_/TypeHashNotSupported"
+    with pytest.raises(ValueError):
+        rmw_zenoh.topic_keyexpr(0, "cmd_vel", s)
+    with pytest.raises(ValueError):
+        rmw_zenoh.topic_keyexpr(0, "/a//b", s)
+
+
+def test_liveliness_tokens_match_design_doc():
+    zid = "aac3178e146ba6f1fc6e6a4085e77f21"
+    assert rmw_zenoh.node_token(2, zid, 0, "listener") == f"@ros2_lv/2/{zid}/0/0/NN/%/%/listener"
+    sub = rmw_zenoh.entity_token(2, zid, 0, 10, "MS", "listener", "/chatter", "std_msgs/msg/String", rmw_zenoh.QoS(depth=10))
+    assert sub == f"@ros2_lv/2/{zid}/0/10/MS/%/%/listener/%chatter/std_msgs::msg::dds_::String_/{DOC_HASH}/::,10:,:,:,,"
+    zid2 = "8b20917502ee955ac4476e0266340d5c"
+    pub = rmw_zenoh.entity_token(2, zid2, 0, 10, "MP", "talker", "/chatter", "std_msgs/msg/String", rmw_zenoh.QoS(depth=7))
+    assert pub == f"@ros2_lv/2/{zid2}/0/10/MP/%/%/talker/%chatter/std_msgs::msg::dds_::String_/{DOC_HASH}/::,7:,:,:,,"
+    # namespace and QoS mangling as in rmw_zenoh issue #643's dump
+    assert rmw_zenoh.mangle("/robot1") == "%robot1" and rmw_zenoh.mangle("/") == "%"
+    assert rmw_zenoh.qos_to_keyexpr(rmw_zenoh.QoS(depth=1000)) == "::,1000:,:,:,,"
+    assert rmw_zenoh.qos_to_keyexpr(rmw_zenoh.SENSOR_QOS) == "2::,5:,:,:,,"
+    assert rmw_zenoh.qos_to_keyexpr(rmw_zenoh.QoS(1, 1, 1, 10)) == ":1:,10:,:,:,,"
+
+
+def test_attachment_format():
+    gid = bytes(range(16))
+    a = rmw_zenoh.encode_attachment(7, 1_700_000_000_123_456_789, gid)
+    # design.md "Publishers": 8 B seq LE, 8 B timestamp LE, 1 B GID length (16), 16 B GID
+    assert len(a) == 33
+    assert a == struct.pack("<qq", 7, 1_700_000_000_123_456_789) + b"\x10" + gid
+    assert rmw_zenoh.decode_attachment(a) == rmw_zenoh.Attachment(7, 1_700_000_000_123_456_789, gid)
+    leg = rmw_zenoh.encode_attachment(-3, 42, gid, rmw_zenoh.ATTACHMENT_LEGACY)
+    assert leg.startswith(b"\x0fsequence_number") and b"\x10source_timestamp" in leg and b"\x0asource_gid\x10" in leg
+    assert rmw_zenoh.decode_attachment(leg) == rmw_zenoh.Attachment(-3, 42, gid)
+    for bad in (a[:20], a + b"\x00"):
+        with pytest.raises(ValueError):
+            rmw_zenoh.decode_attachment(bad)
+    with pytest.raises(ValueError):
+        rmw_zenoh.encode_attachment(1, 1, b"short")
+
+
+# ============================================================================ conversions
+def _quat_matrix(x, y, z, w):
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def test_quaternion_rpy_roundtrip_and_convention():
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        rpy = rng.uniform([-math.pi, -1.5, -math.pi], [math.pi, 1.5, math.pi])
+        q = quaternion_from_rpy(*rpy)
+        np.testing.assert_allclose(rpy_from_quaternion(*q), rpy, atol=1e-9)
+        # same ZYX convention as the rest of DARC (rpy_from_matrix of the rotation matrix)
+        np.testing.assert_allclose(rpy_from_quaternion(*q), rpy_from_matrix(_quat_matrix(*q)[None])[0], atol=1e-9)
+        np.testing.assert_allclose(rpy_from_quaternion(*(-np.array(q))), rpy, atol=1e-9)  # q and -q
+    assert yaw_from_quaternion(0, 0, math.sin(0.35), math.cos(0.35)) == pytest.approx(0.7)
+    assert yaw_from_quaternion(0, 0, 0, 2.0) == 0.0  # normalised
+    with pytest.raises(ValueError):
+        yaw_from_quaternion(0, 0, 0, 0)
+
+
+def test_joint_state_name_mapping():
+    names = ["l_wheel_joint", "wrist_roll_joint", "torso_lift_joint", "shoulder_pan_joint", "head_pan_joint",
+             "elbow_flex_joint", "shoulder_lift_joint", "forearm_roll_joint", "upperarm_roll_joint", "wrist_flex_joint"]
+    pos = [9.0, 0.8, 0.2, 0.1, 9.0, 0.4, 0.2, 0.5, 0.3, 0.6]
+    j = joints_from_joint_state({"name": names, "position": pos})
+    np.testing.assert_allclose(arm_vector(j), [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.8])
+    assert j["torso_lift_joint"] == 0.2 and "head_pan_joint" not in j
+    assert arm_vector(joints_from_joint_state({"name": names[:3], "position": pos[:3]})) is None
+    with pytest.raises(ValueError):
+        joints_from_joint_state({"name": names, "position": pos[:-1]})
+    with pytest.raises(ValueError):
+        joints_from_joint_state({"name": ["shoulder_pan_joint"], "position": [float("nan")]})
+
+
+def test_clip_command():
+    umax = MODEL.limits.u_max
+    u = np.array([5.0, -9.0, 0.1, 0, 0, 0, 0, 0, -100.0])
+    uc, sat = clip_command(u, umax)
+    assert sat and uc[0] == umax[0] and uc[1] == -umax[1] and uc[2] == 0.1 and uc[8] == -umax[8]
+    uc, sat = clip_command(0.5 * umax, umax)
+    assert not sat and np.array_equal(uc, 0.5 * umax)
+    uc, sat = clip_command([np.nan] + [0.0] * 8, umax)
+    assert sat and not uc.any()
+    uc, sat = clip_command([0.1] * 3, umax)
+    assert sat and uc.shape == (9,) and not uc.any()
+
+
+def _odom_dict(x, y, yaw):
+    return cdr.deserialize("nav_msgs/msg/Odometry", bytes(TS.serialize_cdr(ros_odometry(0.0, x, y, yaw), "nav_msgs/msg/Odometry")))
+
+
+def _js_dict(arm, torso=None):
+    names, pos = list(ARM_JOINTS), list(arm)
+    if torso is not None:
+        names.append("torso_lift_joint")
+        pos.append(torso)
+    return {"header": {}, "name": names, "position": pos}
+
+
+def test_core_state_ee_deadman_stale():
+    core = BridgeCore(BridgeConfig(rate_hz=10.0), model=MODEL)
+    arm = np.array([0.3, -0.4, 0.2, 1.0, -0.3, 0.5, 0.1])
+    assert core.tick(0.0, 0.0).state is None  # nothing yet
+    core.on_odometry(_odom_dict(1.0, -2.0, 0.6), 0.0)
+    core.on_joint_state(_js_dict(arm), 0.0)
+    ps = {"pose": {"position": {"x": 1.0, "y": 2.0, "z": 0.9}, "orientation": dict(zip("xyzw", quaternion_from_rpy(0.1, -0.2, 0.3)))}}
+    core.on_human(ps, 0.0)
+    tk = core.tick(0.05, 0.05)
+    assert tk.state["step"] == 0 and tk.human["step"] == 0 and tk.deadman and not tk.u.any()
+    np.testing.assert_allclose(tk.state["base"], [1.0, -2.0, 0.6])
+    np.testing.assert_allclose(tk.state["arm"], arm)
+    ee = MODEL.fk(np.concatenate([[0.6], arm]))
+    np.testing.assert_allclose(tk.state["ee"], ee + [1.0, -2.0, 0, 0, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(tk.human["pose"], [1.0, 2.0, 0.9, 0.1, -0.2, 0.3], atol=1e-12)
+    codec.encode({"v": 1, "kind": "robot_state", **tk.state}, "robot_state")  # valid DARC messages
+    codec.encode({"v": 1, "kind": "human_pose", **tk.human}, "human_pose")
+    # command: clipped, applied while fresh, zero after 2 periods
+    core.on_command({"u": [2.0, 0.1, 0.2, 0, 0, 0, 0, 0, 0]}, 0.1)
+    tk = core.tick(0.25, 0.25)  # 0.15 s old: fresh
+    assert not tk.deadman and tk.u[0] == MODEL.limits.u_max[0] and tk.u[2] == 0.2 and tk.state["saturated"]
+    assert tk.state["step"] == 1 and core.counters.clipped == 1
+    tk = core.tick(0.31, 0.31)  # 0.21 s > 2 periods
+    assert tk.deadman and not tk.u.any()
+    # stale guard: joint states 0.31 s old > 3 periods -> no state, no human, counted
+    assert tk.state is None and tk.human is None and tk.stale
+    n = core.counters.stale
+    core.on_odometry(_odom_dict(1.0, -2.0, 0.6), 0.31)
+    tk = core.tick(0.35, 0.35)
+    assert tk.state is None and tk.human is None and tk.stale and core.counters.stale == n + 1
+    core.on_joint_state(_js_dict(arm, torso=0.2), 0.36)
+    tk = core.tick(0.37, 0.37)
+    assert tk.state["step"] == 2 and tk.state["torso"] == 0.2
+    np.testing.assert_allclose(tk.state["ee"][:3], FetchModel(torso=0.2).fk(np.concatenate([[0.6], arm]))[:3]
+                               + [1.0, -2.0, 0], atol=1e-12)
+    assert tk.state["ee"][2] > ee[2] + 0.19  # the torso lifts the hand
+    assert tk.human is None  # human pose 0.37 s old: stale
+
+
+# ============================================================================ over Zenoh
+def free_ports(n: int) -> list[int]:
+    socks, ports = [], []
+    for _ in range(n):
+        s = socket.socket()
+        s.bind(("127.0.0.1", 0))
+        socks.append(s)
+        ports.append(s.getsockname()[1])
+    for s in socks:
+        s.close()
+    return ports
+
+
+def keyexpr(topic: str, typename: str) -> str:
+    """Built independently of services.bridge: the rmw_zenoh design-doc format, rosbags hash."""
+    pkg, _, name = typename.split("/")
+    return f"0/{topic.lstrip('/')}/{pkg}::msg::dds_::{name}_/{TS.hash_rihs01(typename)}"
+
+
+class StandInRobot:
+    """A ROS 2 robot as rmw_zenoh would show it, written with rosbags: integrates /cmd_vel and
+    the arm velocity commands at 50 Hz and publishes /joint_states, /odom and the handle pose."""
+
+    ARM0 = np.array([1.32, 1.40, -0.20, 1.72, 0.0, 1.66, 0.0])
+
+    def __init__(self, port: int, bridge_port: int, publish_joints: bool = True):
+        conf = TransportConfig(listen=(loopback(port),), connect=(loopback(bridge_port),)).to_zenoh()
+        self.session = zenoh.open(conf)
+        self.lock = threading.Lock()
+        self.base = np.zeros(3)
+        self.arm = self.ARM0.copy()
+        self.v = self.w = 0.0
+        self.qd = np.zeros(7)
+        self.twists: list = []
+        self.arm_cmds: list = []
+        self.attachments: list = []
+        self.publish_joints = publish_joints
+        self.stop = threading.Event()
+        self.subs = [
+            self.session.declare_subscriber(keyexpr("/cmd_vel", "geometry_msgs/msg/Twist"), self._on_twist),
+            self.session.declare_subscriber(keyexpr("/arm_velocity_controller/commands", "std_msgs/msg/Float64MultiArray"),
+                                            self._on_arm),
+        ]
+        self.pubs = {t: self.session.declare_publisher(keyexpr(t, typ)) for t, typ in (
+            ("/joint_states", "sensor_msgs/msg/JointState"), ("/odom", "nav_msgs/msg/Odometry"),
+            ("/human/handle_pose", "geometry_msgs/msg/PoseStamped"))}
+        self.seq = 0
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _att(self, sample) -> None:
+        raw = sample.attachment.to_bytes()
+        seq, ts = struct.unpack_from("<qq", raw)
+        assert len(raw) == 33 and raw[16] == 16
+        self.attachments.append((seq, ts))
+
+    def _on_twist(self, sample) -> None:
+        m = TS.deserialize_cdr(sample.payload.to_bytes(), "geometry_msgs/msg/Twist")
+        self._att(sample)
+        with self.lock:
+            self.v, self.w = m.linear.x, m.angular.z
+            self.twists.append((time.monotonic(), m.linear.x, m.angular.z))
+
+    def _on_arm(self, sample) -> None:
+        m = TS.deserialize_cdr(sample.payload.to_bytes(), "std_msgs/msg/Float64MultiArray")
+        with self.lock:
+            self.qd = np.array(m.data, dtype=float)
+            self.arm_cmds.append((time.monotonic(), self.qd.copy()))
+
+    def _put(self, topic: str, msg, typename: str) -> None:
+        self.seq += 1
+        att = struct.pack("<qq", self.seq, time.time_ns()) + b"\x10" + b"\x42" * 16
+        self.pubs[topic].put(bytes(TS.serialize_cdr(msg, typename)), attachment=att)
+
+    def _run(self) -> None:
+        dt = 0.02
+        while not self.stop.wait(dt):
+            with self.lock:
+                x, y, phi = self.base
+                self.base = np.array([x + dt * self.v * math.cos(phi), y + dt * self.v * math.sin(phi), phi + dt * self.w])
+                self.arm = self.arm + dt * self.qd
+                base, arm = self.base.copy(), self.arm.copy()
+            t = time.time()
+            if self.publish_joints:
+                names = ["l_wheel_joint", "r_wheel_joint", "torso_lift_joint", *reversed(ARM_JOINTS), "head_pan_joint"]
+                pos = [0.0, 0.0, 0.1, *reversed(arm.tolist()), 0.0]
+                self._put("/joint_states", ros_joint_state(t, names, pos), "sensor_msgs/msg/JointState")
+            self._put("/odom", ros_odometry(t, base[0], base[1], base[2]), "nav_msgs/msg/Odometry")
+            q = quaternion_from_rpy(0.0, 0.0, 0.5)
+            self._put("/human/handle_pose", ros_pose_stamped(t, (1.0, 0.2, 0.8), q), "geometry_msgs/msg/PoseStamped")
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(2)
+        for s in self.subs:
+            s.undeclare()
+        self.session.close()
+
+
+class Darc:
+    """A DARC-side peer: collects robot_state / human_pose, publishes commands."""
+
+    def __init__(self, port: int, bridge_port: int):
+        self.session = zenoh.open(TransportConfig(listen=(loopback(port),), connect=(loopback(bridge_port),)).to_zenoh())
+        self.states: list = []
+        self.humans: list = []
+        self.subs = [self.session.declare_subscriber(keys.state("fetch"), lambda s: self.states.append(codec.decode(s.payload.to_bytes(), "robot_state"))),
+                     self.session.declare_subscriber(keys.human("fetch"), lambda s: self.humans.append(codec.decode(s.payload.to_bytes(), "human_pose")))]
+        self.pub = self.session.declare_publisher(keys.command("fetch"))
+
+    def command(self, step: int, u) -> None:
+        msg = {"v": 1, "kind": "command", "step": step, "t": 0.0, "u": np.asarray(u, dtype=float),
+               "theta_bar": np.zeros(8), "J_star": 0.0, "method": "PO-HU"}
+        self.pub.put(codec.encode(msg, "command"))
+
+    def health(self) -> dict:
+        for r in self.session.get(keys.health("fetch", "bridge"), timeout=2.0):
+            if r.ok is not None:
+                return codec.decode(r.ok.payload.to_bytes(), "health")
+        raise AssertionError("no health reply")
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+        self.session.close()
+
+
+@pytest.fixture
+def loop():
+    from services.bridge.service import BridgeServiceConfig, serve
+
+    pb, pr, pd = free_ports(3)
+    cfg = BridgeServiceConfig(rate_hz=10.0)
+    ready, stop = threading.Event(), threading.Event()
+    out = {}
+    th = threading.Thread(target=lambda: out.setdefault("core", serve(cfg, TransportConfig(listen=(loopback(pb),)), ready, stop)),
+                          daemon=True)
+    th.start()
+    assert ready.wait(20), "bridge not ready"
+    robots, darcs = [], []
+
+    def make(publish_joints=True):
+        robots.append(StandInRobot(pr, pb, publish_joints))
+        darcs.append(Darc(pd, pb))
+        time.sleep(0.8)  # let declarations propagate
+        return robots[-1], darcs[-1]
+
+    yield make
+    for d in darcs:
+        d.close()
+    for r in robots:
+        r.close()
+    stop.set()
+    th.join(10)
+    assert not th.is_alive()
+
+
+def wait_until(pred, timeout=5.0, step=0.02) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(step)
+    return pred()
+
+
+def test_loop_commands_move_robot_and_state_follows(loop):
+    robot, darc = loop()
+    assert wait_until(lambda: len(darc.states) >= 3), "no DARC state from the bridge"
+    s = darc.states[-1]
+    np.testing.assert_allclose(s["arm"], StandInRobot.ARM0, atol=1e-9)
+    assert s["torso"] == pytest.approx(0.1)
+    np.testing.assert_allclose(s["ee"], FetchModel(torso=0.1).fk(np.concatenate([[s["base"][2]], s["arm"]])) + np.r_[s["base"][:2], 0, 0, 0, 0], atol=1e-9)
+    h = darc.humans[-1]
+    np.testing.assert_allclose(h["pose"], [1.0, 0.2, 0.8, 0.0, 0.0, 0.5], atol=1e-9)
+    steps = [m["step"] for m in darc.states]
+    assert steps == sorted(steps) and len(set(steps)) == len(steps)
+    assert {m["step"] for m in darc.humans} <= set(steps)
+    # the robot is still: the deadman has been sending zeros
+    assert robot.twists and all(v == 0 and w == 0 for _, v, w in robot.twists)
+    u = np.array([0.2, 0.3, 0.25, -0.2, 0.0, 0.15, 0.0, -0.1, 0.3])
+    t0 = time.monotonic()
+    k = 0
+    while time.monotonic() - t0 < 1.5:
+        darc.command(k, u)
+        k += 1
+        time.sleep(0.1)
+    elapsed = time.monotonic() - t0
+    with robot.lock:
+        arm, base = robot.arm.copy(), robot.base.copy()
+    moved = arm - StandInRobot.ARM0
+    # integrated positions follow the commanded velocities (within the lag of a few periods)
+    assert np.all(np.abs(moved - u[2:] * elapsed) <= np.abs(u[2:]) * 0.5 + 1e-9), (moved, u[2:] * elapsed)
+    assert np.all(np.sign(moved[u[2:] != 0]) == np.sign(u[2:][u[2:] != 0]))
+    assert base[2] == pytest.approx(u[1] * elapsed, rel=0.4) and math.hypot(*base[:2]) == pytest.approx(u[0] * elapsed, rel=0.4)
+    np.testing.assert_allclose(robot.arm_cmds[-1][1], u[2:])
+    # DARC's state follows the robot
+    assert wait_until(lambda: np.allclose(darc.states[-1]["arm"], robot.arm, atol=0.1))
+    # attachments: increasing sequence numbers, wall-clock timestamps
+    seqs = [a[0] for a in robot.attachments]
+    assert seqs == sorted(seqs) and abs(robot.attachments[-1][1] / 1e9 - time.time()) < 5
+    # clipping at the bridge
+    darc.command(k, [5.0, 0, 0, 0, 0, 0, 0, 0, -50.0])
+    assert wait_until(lambda: robot.twists[-1][1] == MODEL.limits.u_max[0])
+    assert wait_until(lambda: robot.arm_cmds[-1][1][-1] == -MODEL.limits.u_max[8])
+    assert wait_until(lambda: darc.states[-1]["saturated"])
+    # the ROS graph sees the bridge: node, publishers and subscriptions as liveliness tokens
+    toks = [str(r.ok.key_expr) for r in darc.session.liveliness().get("@ros2_lv/0/**", timeout=2.0) if r.ok is not None]
+    assert any(t.endswith("/NN/%/%/darc_bridge") for t in toks), toks
+    assert any("/MP/%/%/darc_bridge/%cmd_vel/geometry_msgs::msg::dds_::Twist_/" + TS.hash_rihs01("geometry_msgs/msg/Twist") in t for t in toks)
+    assert any("/MS/%/%/darc_bridge/%joint_states/sensor_msgs::msg::dds_::JointState_/" in t for t in toks)
+    assert any("/MS/%/%/darc_bridge/%human%handle_pose/" in t for t in toks)
+    hl = darc.health()
+    assert hl["state"] == "ok" and hl["rejected_by_reason"]["bridge_clipped"] >= 1
+
+
+def test_deadman_stops_the_robot(loop):
+    robot, darc = loop()
+    u = np.array([0.3, 0.0, 0.4, 0, 0, 0, 0, 0, 0])
+    for k in range(8):
+        darc.command(k, u)
+        time.sleep(0.1)
+    assert wait_until(lambda: robot.twists[-1][1] == pytest.approx(0.3))
+    t_last = time.monotonic()
+    # no more commands: within 2 periods (+ one tick and transport) the robot gets zeros
+    assert wait_until(lambda: robot.twists[-1][1] == 0.0 and not robot.arm_cmds[-1][1].any(), timeout=1.0)
+    t_zero = next(t for t, v, _ in robot.twists if t > t_last and v == 0.0)
+    assert t_zero - t_last <= 2 * 0.1 + 0.1 + 0.05, t_zero - t_last
+    with robot.lock:
+        q = robot.arm[0]
+    time.sleep(0.5)
+    assert robot.arm[0] == pytest.approx(q, abs=1e-12)  # stopped
+    assert darc.health()["rejected_by_reason"]["bridge_deadman"] >= 1
+
+
+def test_stale_state_is_withheld_and_counted(loop):
+    robot, darc = loop(publish_joints=False)  # odometry only: no joint states
+    time.sleep(0.6)
+    assert darc.states == [] and darc.humans == []
+    h = darc.health()
+    assert h["state"] == "degraded" and h["rejected_by_reason"]["bridge_stale"] >= 3
+    robot.publish_joints = True
+    assert wait_until(lambda: len(darc.states) >= 2)
+    assert wait_until(lambda: darc.health()["state"] == "ok")
