@@ -1,0 +1,120 @@
+"""Faults with real processes: kill -9 of the sampler, the predictor and the planner in the
+middle of a realtime episode; each service restarted rejoins without restarting the others."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from proto import codec, keys
+from services.common.transport import TransportConfig, loopback
+from services.launcher import OFFSET, endpoints
+from tests.test_services import PY, free_base_port, stop
+
+NAMES = ("sampler", "predictor", "planner", "simulator")
+
+
+class Watch:
+    """Commands seen on the network: (step, degraded, note, arrival time)."""
+
+    def __init__(self, base: int):
+        self.session = zenoh.open(TransportConfig(connect=tuple(loopback(base + OFFSET[n]) for n in NAMES)).to_zenoh())
+        self.lock = threading.Lock()
+        self.cmds: list[tuple[int, bool, str, float]] = []
+        self.states: list[int] = []
+        self.session.declare_subscriber(keys.command("fetch"), self._on_cmd)
+        self.session.declare_subscriber(keys.state("fetch"), self._on_state)
+
+    def _on_cmd(self, sample):
+        m = codec.decode(sample.payload.to_bytes(), "command")
+        with self.lock:
+            self.cmds.append((m["step"], bool(m.get("degraded", False)), m.get("note", ""), time.monotonic()))
+
+    def _on_state(self, sample):
+        m = codec.decode(sample.payload.to_bytes(), "robot_state")
+        with self.lock:
+            self.states.append(m["step"])
+
+    def step(self) -> int:
+        with self.lock:
+            return self.states[-1] if self.states else -1
+
+    def wait(self, pred, timeout: float, what: str):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            with self.lock:
+                got = pred(list(self.cmds))
+            if got:
+                return got
+            time.sleep(0.05)
+        raise AssertionError(f"timed out waiting for {what}; last commands {self.cmds[-3:]}")
+
+    def close(self):
+        self.session.close()
+
+
+def launch(name: str, base: int, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([PY, "-m", f"services.{name}", *extra, *endpoints(base, name, NAMES)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+
+
+def test_kill_and_restart_every_service_mid_episode(tmp_path):
+    base = free_base_port()
+    trace = tmp_path / "faults.npz"
+    args = {"sampler": (), "predictor": ("--backend", "nominal"), "planner": ("--sampler-timeout", "0.5", "--forecast-timeout", "0.5"),
+            "simulator": ("--clock", "realtime", "--rate", "20", "--steps", "400", "--plant", "kinematic",
+                          "--trace", str(trace))}
+    procs = {n: launch(n, base, *args[n]) for n in NAMES}
+    w = Watch(base)
+    try:
+        w.wait(lambda c: len(c) > 20 and not c[-1][1], 60, "normal commands")
+
+        # --- sampler: kill -9 -> degraded (no pose optimisation), restart -> back to normal
+        procs["sampler"].send_signal(signal.SIGKILL)
+        procs["sampler"].wait()
+        t_kill = time.monotonic()
+        w.wait(lambda c: any(d and "sampler" in n and t > t_kill for _, d, n, t in c), 10, "degraded commands (sampler)")
+        procs["sampler"] = launch("sampler", base, *args["sampler"])
+        t_back = time.monotonic()
+        w.wait(lambda c: any(not d and t > t_back + 0.3 for _, d, n, t in c), 30, "normal commands after sampler restart")
+
+        # --- predictor: kill -9 -> constant-velocity fallback, restart -> back to normal
+        procs["predictor"].send_signal(signal.SIGKILL)
+        procs["predictor"].wait()
+        t_kill = time.monotonic()
+        w.wait(lambda c: any(d and "constant-velocity" in n and t > t_kill for _, d, n, t in c), 10,
+               "constant-velocity fallback commands")
+        procs["predictor"] = launch("predictor", base, *args["predictor"])
+        t_back = time.monotonic()
+        w.wait(lambda c: any(not d and t > t_back + 0.3 for _, d, n, t in c), 30, "normal commands after predictor restart")
+
+        # --- planner: kill -9 -> the realtime simulator stops the robot; restart -> resumes
+        procs["planner"].send_signal(signal.SIGKILL)
+        procs["planner"].wait()
+        k_kill = w.step()
+        time.sleep(1.5)  # 30 periods without a planner
+        k_dead_end = w.step()
+        procs["planner"] = launch("planner", base, *args["planner"])
+        t_back = time.monotonic()
+        w.wait(lambda c: any(t > t_back for *_, t in c), 30, "commands from the restarted planner")
+        out, _ = procs["simulator"].communicate(timeout=60)
+        assert procs["simulator"].returncode == 0, out
+    finally:
+        w.close()
+        for n, p in procs.items():
+            if p.poll() is None:
+                stop(p)
+    tr = np.load(trace)
+    u = tr["u_applied"]
+    assert len(u) == 400
+    outage = u[k_kill + 3: k_dead_end]  # 2 periods of grace, then the deadman
+    assert len(outage) >= 15 and np.all(outage == 0.0), "robot not stopped while the planner was down"
+    after = u[k_dead_end + 40:]
+    assert np.any(np.abs(after) > 0), "episode did not resume with the restarted planner"
