@@ -28,7 +28,6 @@ rosbags = pytest.importorskip("rosbags")
 from rosbags.typesys import Stores, get_typestore  # noqa: E402
 
 TS = get_typestore(Stores.ROS2_JAZZY)
-TS_HUMBLE = get_typestore(Stores.ROS2_HUMBLE)
 TYPES = ["geometry_msgs/msg/Twist", "std_msgs/msg/Float64MultiArray", "sensor_msgs/msg/JointState",
          "nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped"]
 
@@ -107,6 +106,11 @@ def test_cdr_decodes_rosbags_bytes_and_encodes_identical_bytes():
     d = cdr.deserialize("nav_msgs/msg/Odometry", bytes(TS.serialize_cdr(samples["nav_msgs/msg/Odometry"], "nav_msgs/msg/Odometry")))
     assert d["child_frame_id"] == "base_link" and d["header"]["stamp"] == {"sec": 12, "nanosec": 250000000}
     assert d["pose"]["covariance"] == list(range(36)) and d["pose"]["pose"]["position"]["x"] == 1.5
+    np.testing.assert_allclose(base_from_odometry(d), [1.5, -2.0, 0.7], atol=1e-12)
+    q = quaternion_from_rpy(0.1, 0.2, -0.3)
+    ps = cdr.deserialize("geometry_msgs/msg/PoseStamped", bytes(TS.serialize_cdr(ros_pose_stamped(2.0, (0.5, 0.2, 0.9), q),
+                                                                                 "geometry_msgs/msg/PoseStamped")))
+    np.testing.assert_allclose(human_from_pose_stamped(ps), [0.5, 0.2, 0.9, 0.1, 0.2, -0.3], atol=1e-12)
     # ours -> rosbags
     u = np.array([0.4, -0.3, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7])
     tw = TS.deserialize_cdr(cdr.serialize("geometry_msgs/msg/Twist", twist_from_u(u)), "geometry_msgs/msg/Twist")
@@ -516,3 +520,68 @@ def test_stale_state_is_withheld_and_counted(loop):
     robot.publish_joints = True
     assert wait_until(lambda: len(darc.states) >= 2)
     assert wait_until(lambda: darc.health()["state"] == "ok")
+
+
+def test_real_planner_drives_the_stand_in_robot_through_the_bridge():
+    """sampler + predictor (hold) + planner + bridge as processes, the stand-in ROS robot in
+    this process: the planner's commands reach the robot as Twist/Float64MultiArray and move it."""
+    import signal
+    import subprocess
+    import sys
+
+    names = ("sampler", "predictor", "planner", "bridge")
+    ports = dict(zip(names, free_ports(len(names))))
+    pr, pd = free_ports(2)
+
+    def args(name):
+        out = ["--listen", loopback(ports[name])]
+        for other in names:
+            if other != name:
+                out += ["--connect", loopback(ports[other])]
+        return out
+
+    extra = {"predictor": ["--backend", "hold"], "bridge": ["--rate", "10"]}
+    procs = {n: subprocess.Popen([sys.executable, "-m", f"services.{n}", *extra.get(n, []), *args(n)],
+                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+             for n in names}
+    robot = darc = None
+    try:
+        robot = StandInRobot(pr, ports["bridge"])
+        darc = Darc(pd, ports["bridge"])
+        alive = lambda: {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in  # noqa: E731
+                         darc.session.liveliness().get(keys.alive("fetch", "*"), timeout=1.0) if r.ok is not None}
+        assert wait_until(lambda: set(names) <= alive(), timeout=90, step=0.5), alive()
+        cmds = []
+        sub = darc.session.declare_subscriber(keys.command("fetch"), lambda s: cmds.append(codec.decode(s.payload.to_bytes(), "command")))
+        assert wait_until(lambda: len(cmds) >= 10, timeout=60, step=0.2), "no planner commands"
+        with robot.lock:
+            arm0 = robot.arm.copy()
+        time.sleep(1.0)
+        with robot.lock:
+            arm1 = robot.arm.copy()
+        sub.undeclare()
+        assert np.abs(arm1 - arm0).max() > 1e-3, "the robot did not move"
+        # what the robot received is what the planner commanded (clipped)
+        sent = [np.clip(c["u"], -MODEL.limits.u_max, MODEL.limits.u_max) for c in cmds]
+        got = [q for _, q in robot.arm_cmds[-40:] if q.any()]
+        assert len(got) >= 5
+        for q in got[-5:]:
+            assert any(np.allclose(q, u[2:], rtol=0, atol=1e-12) for u in sent), q
+        # the planner answered the bridge's states: its command steps are the bridge's state steps
+        assert {c["step"] for c in cmds} <= {m["step"] for m in darc.states}
+    finally:
+        if darc:
+            darc.close()
+        if robot:
+            robot.close()
+        for p in procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        codes = {}
+        for n, p in procs.items():
+            try:
+                codes[n] = p.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                codes[n] = p.wait()
+    assert codes == {n: 0 for n in names}, {n: (c, procs[n].stdout.read()[-2000:]) for n, c in codes.items()}

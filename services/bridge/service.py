@@ -192,5 +192,5 @@ def main(argv=None) -> int:
              "node", "namespace", "cmd_vel_topic", "arm_topic", "joint_states_topic", "odom_topic", "human_topic")
     cfg = from_file_and_args(BridgeServiceConfig, args.config, "bridge", {k: getattr(args, k) for k in names})
     core = serve(cfg, transport_from_args(args, "bridge"))
-    log.info("bridge stopped: %s", core.counters.as_map())
+    log.info("bridge counters: %s", core.counters.as_map())
     return 0

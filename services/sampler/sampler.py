@@ -50,7 +50,8 @@ class CVAESampler:
     k : int           default K when ``generate`` is given ``K=None`` (paper: 20).
     mse_tol : float   max pose MSE of a kept candidate (paper: 0.02).
     refine : bool     run ``dls_refine`` onto the exact pose on the kept candidates.
-    refine_iters : int
+    refine_iters : int  DLS steps; on the paper's 'Given' configuration 3 steps leave max-abs
+                        pose errors up to ~4e-6 over 20 candidates, 4 steps < 1e-9.
     """
 
     def __init__(self, model_path=None, fetch_model: FetchModel | None = None, n_samples: int = 100,
