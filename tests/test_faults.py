@@ -33,12 +33,18 @@ class Watch:
         self.session.declare_subscriber(keys.state("fetch"), self._on_state)
 
     def _on_cmd(self, sample):
-        m = codec.decode(sample.payload.to_bytes(), "command")
+        try:
+            m = codec.decode(sample.payload.to_bytes(), "command")
+        except ValueError:  # a fuzzer's message: not ours to count
+            return
         with self.lock:
             self.cmds.append((m["step"], bool(m.get("degraded", False)), m.get("note", ""), time.monotonic()))
 
     def _on_state(self, sample):
-        m = codec.decode(sample.payload.to_bytes(), "robot_state")
+        try:
+            m = codec.decode(sample.payload.to_bytes(), "robot_state")
+        except ValueError:
+            return
         with self.lock:
             self.states.append(m["step"])
 
@@ -60,9 +66,12 @@ class Watch:
         self.session.close()
 
 
-def launch(name: str, base: int, *extra: str) -> subprocess.Popen:
+def launch(name: str, base: int, *extra: str, log=None) -> subprocess.Popen:
+    """Start one service; its log goes to ``log`` (a path) or is discarded (a PIPE nobody reads
+    would fill and block the service)."""
+    out = open(log, "a") if log else subprocess.DEVNULL
     return subprocess.Popen([PY, "-m", f"services.{name}", *extra, *endpoints(base, name, NAMES)],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+                            stdout=out, stderr=subprocess.STDOUT, text=True, start_new_session=True)
 
 
 def test_kill_and_restart_every_service_mid_episode(tmp_path):
@@ -71,7 +80,7 @@ def test_kill_and_restart_every_service_mid_episode(tmp_path):
     args = {"sampler": (), "predictor": ("--backend", "nominal"), "planner": ("--sampler-timeout", "0.5", "--forecast-timeout", "0.5"),
             "simulator": ("--clock", "realtime", "--rate", "20", "--steps", "400", "--plant", "kinematic",
                           "--trace", str(trace))}
-    procs = {n: launch(n, base, *args[n]) for n in NAMES}
+    procs = {n: launch(n, base, *args[n], log=tmp_path / f"{n}.log") for n in NAMES}
     w = Watch(base)
     try:
         w.wait(lambda c: len(c) > 20 and not c[-1][1], 60, "normal commands")
@@ -81,7 +90,7 @@ def test_kill_and_restart_every_service_mid_episode(tmp_path):
         procs["sampler"].wait()
         t_kill = time.monotonic()
         w.wait(lambda c: any(d and "sampler" in n and t > t_kill for _, d, n, t in c), 10, "degraded commands (sampler)")
-        procs["sampler"] = launch("sampler", base, *args["sampler"])
+        procs["sampler"] = launch("sampler", base, *args["sampler"], log=tmp_path / "sampler.log")
         t_back = time.monotonic()
         w.wait(lambda c: any(not d and t > t_back + 0.3 for _, d, n, t in c), 30, "normal commands after sampler restart")
 
@@ -91,7 +100,7 @@ def test_kill_and_restart_every_service_mid_episode(tmp_path):
         t_kill = time.monotonic()
         w.wait(lambda c: any(d and "constant-velocity" in n and t > t_kill for _, d, n, t in c), 10,
                "constant-velocity fallback commands")
-        procs["predictor"] = launch("predictor", base, *args["predictor"])
+        procs["predictor"] = launch("predictor", base, *args["predictor"], log=tmp_path / "predictor.log")
         t_back = time.monotonic()
         w.wait(lambda c: any(not d and t > t_back + 0.3 for _, d, n, t in c), 30, "normal commands after predictor restart")
 
@@ -101,11 +110,10 @@ def test_kill_and_restart_every_service_mid_episode(tmp_path):
         k_kill = w.step()
         time.sleep(1.5)  # 30 periods without a planner
         k_dead_end = w.step()
-        procs["planner"] = launch("planner", base, *args["planner"])
+        procs["planner"] = launch("planner", base, *args["planner"], log=tmp_path / "planner.log")
         t_back = time.monotonic()
         w.wait(lambda c: any(t > t_back for *_, t in c), 30, "commands from the restarted planner")
-        out, _ = procs["simulator"].communicate(timeout=60)
-        assert procs["simulator"].returncode == 0, out
+        assert procs["simulator"].wait(timeout=60) == 0
     finally:
         w.close()
         for n, p in procs.items():

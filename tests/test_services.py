@@ -43,7 +43,7 @@ def free_base_port() -> int:
 
 def start(name: str, base: int, *extra: str, names=("sampler", "predictor", "planner", "simulator")) -> subprocess.Popen:
     cmd = [PY, "-m", f"services.{name}", *extra, *endpoints(base, name, names)]
-    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
 
 
 def stop(p: subprocess.Popen, timeout: float = 10.0) -> int:
@@ -167,15 +167,15 @@ def test_router_and_clients_on_a_second_endpoint(tmp_path):
     planner as Zenoh clients of it, a plan query through the router."""
     port = free_base_port() + 7
     router = subprocess.Popen([PY, "-m", "services.common.router", "--zenoh-config", "deploy/zenoh/router.json5",
-                               "--listen", loopback(port)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                               "--listen", loopback(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                               start_new_session=True)
     procs = []
     try:
         time.sleep(0.5)
         for name in ("sampler", "planner"):
             procs.append(subprocess.Popen([PY, "-m", f"services.{name}", "--zenoh-config", "deploy/zenoh/client.json5",
-                                           "--connect", loopback(port)], stdout=subprocess.PIPE,
-                                          stderr=subprocess.STDOUT, text=True, start_new_session=True))
+                                           "--connect", loopback(port)], stdout=subprocess.DEVNULL,
+                                          stderr=subprocess.DEVNULL, start_new_session=True))
         tc = TransportConfig(zenoh_config="deploy/zenoh/client.json5", connect=(loopback(port),))
         with PlannerClient(transport=tc, timeout=5.0) as client:
             wait_alive(client, ("sampler", "planner"))

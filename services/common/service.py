@@ -70,10 +70,16 @@ class Service:
 
     # ------------------------------------------------------------------ bookkeeping
     def reject(self, reason: str, error: str) -> None:
+        """Count a rejected message under ``reason``. The log gets the first 10 of each reason
+        and then one line per 1000, so a flood of bad input cannot flood the log."""
         with self._lock:
             self.rejected[reason] += 1
+            n = self.rejected[reason]
             self.last_error = error[:4000]
-        log.warning("%s rejected (%s): %s", self.name, reason, error)
+        if n <= 10 or n % 1000 == 0:
+            log.warning("%s rejected (%s, %d so far): %s", self.name, reason, n, error)
+        else:
+            log.debug("%s rejected (%s): %s", self.name, reason, error)
 
     def count_in(self) -> None:
         with self._lock:
