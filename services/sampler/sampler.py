@@ -22,7 +22,43 @@ import torch
 from services.common.errors import DarcValueError, check_array
 from services.common.robot import NTHETA, FetchModel, wrap_angle
 from services.planner.candidates import CandidateSet, dls_refine
+from services.common.fastfk import FastFK
 from services.sampler.cvae import CVAE, load_model
+
+
+class NumpyDecoder:
+    """The CVAE decoder's forward pass in numpy from the trained weights (34 -> 64 -> 128 -> 8,
+    ReLU; float32 like the trained model), with the model's normalisation and residual output.
+    At batch 100 it avoids torch's per-call overhead; equal to the torch decoder to float32
+    precision (tested)."""
+
+    def __init__(self, net: CVAE):
+        lin = [m for m in net.decoder if isinstance(m, torch.nn.Linear)]
+        if len(lin) != 3:
+            raise ValueError(f"decoder: expected 3 linear layers but found {len(lin)}")
+        self.W = [np.ascontiguousarray(l.weight.detach().float().numpy().T) for l in lin]
+        self.b = [l.bias.detach().float().numpy().copy() for l in lin]
+        g = lambda name: getattr(net, name).detach().double().numpy().copy()  # noqa: E731
+        self.s_mean, self.s_std, self.t_mean, self.t_std = g("s_mean"), g("s_std"), g("theta_mean"), g("theta_std")
+        self.residual, self.delta_scale = net.residual, float(net.delta_scale)
+
+    def __call__(self, xi: np.ndarray, s: np.ndarray, theta0: np.ndarray) -> np.ndarray:
+        """xi (n, latent), s (6,), theta0 (8,) -> theta_hat (n, 8)."""
+        n = len(xi)
+        cond = np.concatenate([(s - self.s_mean) / self.s_std, (theta0 - self.t_mean) / self.t_std])
+        h = np.empty((n, xi.shape[1] + len(cond)), dtype=np.float32)
+        h[:, : xi.shape[1]] = xi
+        h[:, xi.shape[1]:] = cond
+        h = h @ self.W[0]
+        h += self.b[0]
+        np.maximum(h, 0.0, out=h)
+        h = h @ self.W[1]
+        h += self.b[1]
+        np.maximum(h, 0.0, out=h)
+        out = (h @ self.W[2] + self.b[2]).astype(np.float64)
+        if self.residual:
+            return theta0 + self.delta_scale * out
+        return self.t_mean + self.t_std * out
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "cvae" / "cvae.pt"
 
@@ -52,10 +88,17 @@ class CVAESampler:
     refine : bool     run ``dls_refine`` onto the exact pose on the kept candidates.
     refine_iters : int  DLS steps; on the paper's 'Given' configuration 3 steps leave max-abs
                         pose errors up to ~4e-6 over 20 candidates, 4 steps < 1e-9.
+    engine : 'numpy' (default: numpy decoder + compiled batch FK for the filter) or 'torch'.
+    self_collision : drop candidates whose primitive shapes collide (checked best-first until K
+                     are found), and count them in the note and ``last_counts``.
     """
 
     def __init__(self, model_path=None, fetch_model: FetchModel | None = None, n_samples: int = 100,
-                 k: int = 20, mse_tol: float = 0.02, refine: bool = False, refine_iters: int = 3):
+                 k: int = 20, mse_tol: float = 0.02, refine: bool = False, refine_iters: int = 4,
+                 engine: str = "numpy", self_collision: bool = True):
+        if engine not in ("numpy", "torch"):
+            raise DarcValueError(f"engine: expected 'numpy' or 'torch' but found {engine!r}")
+        self.engine = engine
         if isinstance(model_path, CVAE):
             self.net = model_path.eval()
         else:
@@ -70,6 +113,12 @@ class CVAESampler:
         self.refine, self.refine_iters = bool(refine), int(refine_iters)
         self._centre, self._reach = _reach(self.model)
         self._cont = self.model.limits.continuous
+        self._np_decoder = NumpyDecoder(self.net) if engine == "numpy" else None
+        from services.sampler.collision import SelfCollision
+
+        self._collision = SelfCollision(self.model) if self_collision else None
+        self.last_counts: dict = {}
+        self._fk = FastFK(self.model) if engine == "numpy" else self.model.fk
 
     # ------------------------------------------------------------------ checks
     def _check(self, theta0, K):
@@ -105,6 +154,8 @@ class CVAESampler:
         back next to ``theta0``."""
         offset = np.where(self._cont, theta0 - wrap_angle(theta0), 0.0)
         th0w = theta0 - offset
+        if self._np_decoder is not None:
+            return self._np_decoder(rng.standard_normal((n, self.net.latent)), s, th0w) + offset
         xi = rng.standard_normal((n, self.net.latent)).astype(np.float32)
         prev = torch.get_num_threads()
         torch.set_num_threads(1)
@@ -135,21 +186,34 @@ class CVAESampler:
         n_lim = int(np.sum(~ok))
         cand = cand[ok]
         if len(cand):
-            err = self.model.fk(cand) - s
+            err = self._fk(cand) - s
             err[:, 3:] = wrap_angle(err[:, 3:])
             mse = np.mean(err**2, axis=1)
             keep = mse <= self.mse_tol
             cand, err, mse = cand[keep], err[keep], mse[keep]
         n_pose = self.n_samples - n_lim - len(cand)
         if len(cand) == 0:
+            self.last_counts = {"samples": self.n_samples, "off_limits": n_lim, "pose": n_pose, "collision": 0, "kept": 0}
             return CandidateSet(theta0[None].copy(), np.zeros(1), True,
                                 f"no CVAE sample of {self.n_samples} met the joint limits ({n_lim} dropped) "
                                 f"and pose MSE <= {self.mse_tol} ({n_pose} dropped); current configuration only")
         score = np.sum((cand - theta0) ** 2, axis=1) + np.sum(err**2, axis=1)
-        order = np.argsort(score, kind="stable")[:K]
+        order = np.argsort(score, kind="stable")
+        n_coll = 0
+        if self._collision is not None:
+            free, n_coll = self._collision.first_free(cand[order], K)
+            order = order[free]
+        else:
+            order = order[:K]
+        self.last_counts = {"samples": self.n_samples, "off_limits": n_lim, "pose": n_pose, "collision": n_coll,
+                            "kept": int(len(order))}
+        if len(order) == 0:
+            return CandidateSet(theta0[None].copy(), np.zeros(1), True,
+                                f"all {self.n_samples - n_lim - n_pose} CVAE samples within limits and pose tolerance "
+                                f"are in self-collision; current configuration only")
         cand, err = cand[order], err[order]
         note = (f"{len(cand)} of {self.n_samples} CVAE samples kept ({n_lim} off limits, "
-                f"{n_pose} pose MSE > {self.mse_tol})")
+                f"{n_pose} pose MSE > {self.mse_tol}, {n_coll} in self-collision)")
         if self.refine:
             ref, rerr = dls_refine(self.model, cand, s, iters=self.refine_iters)
             good = self.model.within_limits(ref)
