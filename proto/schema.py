@@ -152,6 +152,7 @@ SCHEMAS: dict[str, tuple[Field, ...]] = {
         F("tracking_error", "f64", unit="m", doc="mean |p_ee - p_human| over steps 1..T"),
         F("saturated_steps", "i64", doc="commands clipped by the limits"),
         F("missed", "i64", doc="steps without a fresh command (realtime clock) or timed out (lockstep)"),
+        F("degraded_steps", "i64", required=False, doc="steps whose command was marked degraded"),
         F("method", "str", required=False, doc="method of the last command"),
         F("latency_p50_ms", "f64", required=False, unit="ms", doc="state published -> command received"),
         F("latency_p99_ms", "f64", required=False, unit="ms"),

@@ -33,7 +33,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     pc = PlannerConfig(method=args.method, H=args.horizon, q_weight=args.q, eta=args.eta,
                        solver=args.solver, evaluator=args.evaluator,
-                       drift=args.drift or default_drift(args.predictor))
+                       drift=args.drift or default_drift(args.predictor), generator=args.generator)
     cfg = EpisodeConfig(scenario=args.scenario, steps=args.steps, seed=args.seed, planner=pc, predictor=args.predictor)
     res = run_episode(cfg)
     out = {"scenario": args.scenario, "method": args.method, "seed": args.seed, "eta": args.eta,
@@ -66,6 +66,14 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         res = bench_pool()
         print(json.dumps(res) if args.json else json.dumps(res, indent=1))
         return 0
+    if args.target == "sampler":
+        from services.sampler.bench import bench_sampler
+
+        res = bench_sampler(repeats=args.repeats)
+        print(json.dumps(res) if args.json else "\n".join(
+            f"samples {r['samples']:>4} refine {r['refine']!s:>5} collision {r['self_collision']!s:>5}: "
+            f"p50 {r['p50_ms']:.3f} ms, p99 {r['p99_ms']:.3f} ms, pose RMSE {r['pose_rmse']:.2e}" for r in res["results"]))
+        return 0
     if args.target == "predictor":
         from services.predictor.bench import bench_predictor
 
@@ -87,6 +95,13 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _cmd_experiment(args: argparse.Namespace) -> int:
+    if args.target == "cvae":
+        from services.sampler import report
+
+        argv = ["--json"] if args.json else []
+        if args.quick:
+            argv.append("--quick")
+        return report.main(argv)
     if args.target == "predictor":
         from services.predictor import drift, evaluate
 
@@ -140,15 +155,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="reference source: nominal (N experiments) or lstm (P experiments)")
     r.add_argument("--drift", choices=("add", "mean"), default=None,
                    help="DESIGN decision 6; default: 'mean' with the LSTM (measured better), 'add' otherwise")
+    r.add_argument("--generator", choices=("cvae", "cvae-raw", "nullspace"), default="cvae",
+                   help="candidates of the PO methods")
     r.add_argument("--json", action="store_true")
     r.set_defaults(func=_cmd_run)
 
     b = sub.add_parser("bench", help="benchmarks")
-    b.add_argument("target", choices=("planner", "loop", "pool", "predictor"))
+    b.add_argument("target", choices=("planner", "loop", "pool", "predictor", "sampler"))
     b.add_argument("--rate", type=float, default=100.0, help="loop: realtime rate (Hz)")
     b.add_argument("--seconds", type=float, default=60.0, help="loop: duration")
     b.add_argument("--method", default="PO-HU", help="loop: planner method")
-    b.add_argument("--generator", default="nullspace", help="loop: sampler generator")
+    b.add_argument("--generator", default="cvae", help="loop: sampler generator")
     b.add_argument("--base-port", type=int, default=7450)
     b.add_argument("--json", action="store_true")
     b.add_argument("--repeats", type=int, default=300)
@@ -156,7 +173,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.set_defaults(func=_cmd_bench)
 
     e = sub.add_parser("experiment", help="regenerate the paper's evaluations")
-    e.add_argument("target", choices=("predictor",))
+    e.add_argument("target", choices=("predictor", "cvae"))
+    e.add_argument("--quick", action="store_true", help="cvae: a small run (for tests)")
     e.add_argument("--json", action="store_true")
     e.add_argument("--seeds", type=int, default=10, help="predictor: seeds of realised A/B paths")
     e.add_argument("--loop-seeds", type=int, default=5, help="predictor: closed-loop seeds for the drift comparison")
@@ -171,6 +189,10 @@ def build_parser() -> argparse.ArgumentParser:
     u.set_defaults(func=_cmd_up)
     for name in SERVICE_MAINS:
         sub.add_parser(name, help=f"run the {name} service (darc {name} --help)", add_help=False)
+    sub.add_parser("dataset", help="darc dataset cvae --samples N --seed S --out FILE.npz (DESIGN decision 7)",
+                   add_help=False)
+    sub.add_parser("train", help="retrain a shipped model: darc train cvae|lstm [flags] (see models/*/card.json)",
+                   add_help=False)
 
     q = sub.add_parser("plan", help="ask the running planner for a plan (JSON in, JSON out)")
     q.add_argument("--json", required=True, help="plan_request as a JSON object, e.g. '{\"theta0\": [...], \"base\": [0,0,0]}'")
@@ -194,6 +216,8 @@ def build_parser() -> argparse.ArgumentParser:
     m.set_defaults(func=_cmd_model)
     return p
 
+
+TRAIN_MAINS = {"cvae": "services.sampler.train", "lstm": "services.predictor.train"}
 
 SERVICE_MAINS = {
     "simulator": "services.simulator.service",
@@ -238,10 +262,17 @@ def _cmd_up(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    if argv and argv[0] in SERVICE_MAINS:  # darc <service> [flags]: the service's own parser
-        import importlib
+    import importlib
 
+    if argv and argv[0] in SERVICE_MAINS:  # darc <service> [flags]: the service's own parser
         return importlib.import_module(SERVICE_MAINS[argv[0]]).main(argv[1:])
+    if len(argv) >= 2 and argv[0] == "train" and argv[1] in TRAIN_MAINS:  # darc train cvae|lstm [flags]
+        importlib.import_module(TRAIN_MAINS[argv[1]]).train_main(argv[2:])
+        return 0
+    if len(argv) >= 2 and argv[0] == "dataset" and argv[1] == "cvae":  # darc dataset cvae [flags]
+        from services.sampler.dataset import main as dataset_main
+
+        return dataset_main(argv[2:])
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")

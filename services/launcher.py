@@ -57,8 +57,12 @@ def service_args(name: str, a: argparse.Namespace) -> list[str]:
         return common + out
     if name == "planner":
         drift = a.drift or ("mean" if a.backend == "lstm" else "add")
+        # lockstep is for reproducible experiments: wait for the sampler and the forecast as
+        # long as it takes (a loaded machine must not change the result); realtime keeps the
+        # planner's short defaults and degrades instead.
+        waits = ["--sampler-timeout", "30", "--forecast-timeout", "30"] if a.clock == "lockstep" else []
         return common + ["--seed", str(a.seed), "--method", a.method, "-H", str(a.horizon), "--q", str(a.q),
-                         "--eta", str(a.eta), "--drift", drift]
+                         "--eta", str(a.eta), "--drift", drift, *waits]
     if name == "predictor":
         return common + ["--backend", a.backend, "--scenario", a.scenario, "--steps", str(a.steps)]
     if name == "sampler":
@@ -219,7 +223,7 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--horizon", "-H", type=int, default=8)
     p.add_argument("--q", type=float, default=1500.0)
     p.add_argument("--backend", default="nominal", help="predictor backend: nominal, lstm, constant_velocity, hold")
-    p.add_argument("--generator", default="nullspace", help="sampler generator: nullspace or cvae")
+    p.add_argument("--generator", default="cvae", help="sampler generator: cvae (refined), cvae-raw or nullspace")
     p.add_argument("--drift", choices=("add", "mean"), default=None,
                    help="DESIGN decision 6; default 'mean' with the LSTM backend, 'add' otherwise")
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")

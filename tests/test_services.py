@@ -80,7 +80,7 @@ def test_lockstep_episode_over_services_equals_in_process(tmp_path, method, back
     pc = PlannerConfig(method=method, H=H, drift="mean" if backend == "lstm" else "add")
     ref = run_episode(EpisodeConfig(scenario="A", steps=40, seed=3, planner=pc, predictor=backend))
     tr = np.load(trace)
-    assert res["steps"] == 40 and res["missed"] == 0
+    assert res["steps"] == 40 and res["missed"] == 0 and res["degraded_steps"] == 0
     np.testing.assert_allclose(tr["u_applied"], ref.u, rtol=0, atol=1e-9)
     assert abs(res["total_cost"] - ref.total_cost) <= 1e-9 * max(1.0, ref.total_cost)
     assert abs(res["tracking_error"] - ref.tracking_error) < 1e-9

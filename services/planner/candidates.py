@@ -92,3 +92,19 @@ class NullSpaceGenerator:
             return CandidateSet(theta0[None].copy(), np.zeros(1), True,
                                 f"no null-space candidate of {n_draw} met limits and tol {self.tol}; current configuration only")
         return CandidateSet(th, err, False, f"{len(th)} of {n_draw} null-space draws kept")
+
+
+GENERATORS = ("cvae", "cvae-raw", "nullspace")
+"""Generator names: the CVAE refined onto the exact pose (default), the raw CVAE (paper), the
+null-space stand-in."""
+
+
+def make_generator(name: str, model: FetchModel) -> CandidateGenerator:
+    """A candidate generator by name (see :data:`GENERATORS`)."""
+    if name == "nullspace":
+        return NullSpaceGenerator(model)
+    if name in ("cvae", "cvae-raw"):
+        from services.sampler.sampler import CVAESampler
+
+        return CVAESampler(fetch_model=model, refine=name == "cvae")
+    raise DarcValueError(f"generator: expected one of {list(GENERATORS)} but found {name!r}")

@@ -24,7 +24,7 @@ import numpy as np
 from services.common.errors import DarcValueError, check_array
 from services.common.robot import NPOSE, NTHETA, NU, FetchModel, wrap_angle
 from services.planner import riccati
-from services.planner.candidates import CandidateGenerator, NullSpaceGenerator
+from services.planner.candidates import GENERATORS, CandidateGenerator, make_generator
 from services.planner.fast import FusedEvaluator
 from services.planner.riccati import CostWeights, Disturbance
 
@@ -78,7 +78,8 @@ class PlannerConfig:
     human's mean drift alpha enters (DESIGN decision 6): 'add' subtracts D alpha from every
     reference increment (the paper; right for the nominal path), 'mean' treats the reference as
     the mean path already (a forecast that learned the drift) and zeroes alpha, keeping Sigma.
-    evaluator : ``compiled``
+    generator : candidate generator of the PO methods: 'cvae' (refined onto the exact pose),
+    'cvae-raw' (the paper's filter only) or 'nullspace' (the stand-in). evaluator : ``compiled``
     (numba kernel) or ``numpy``. solver : ``closed_form`` (eq. (9)) or ``qp`` (CasADi QP with
     the robot's velocity limits for the chosen candidate).
     """
@@ -99,6 +100,7 @@ class PlannerConfig:
     solver: str = "closed_form"
     include_current: bool = True
     drift: str = "add"
+    generator: str = "cvae"
 
     def __post_init__(self):
         get_method(self.method)
@@ -109,6 +111,8 @@ class PlannerConfig:
                 raise DarcValueError(f"{name}: expected a finite value > 0 but found {v}")
         if self.evaluator not in riccati.EVALUATORS:
             raise DarcValueError(f"evaluator: expected one of {sorted(riccati.EVALUATORS)} but found {self.evaluator!r}")
+        if self.generator not in GENERATORS:
+            raise DarcValueError(f"generator: expected one of {list(GENERATORS)} but found {self.generator!r}")
         if self.drift not in ("add", "mean"):
             raise DarcValueError(f"drift: expected 'add' or 'mean' but found {self.drift!r}")
         if self.solver not in ("closed_form", "qp"):
@@ -206,7 +210,7 @@ class Planner:
         self.config = config
         self.method = get_method(config.method)
         self.model = model or FetchModel()
-        self.generator = generator or NullSpaceGenerator(self.model)
+        self.generator = generator or make_generator(config.generator, self.model)
         self.seed = int(seed)
         self.weights = weights or config.weights()
         self.dist_true = disturbance or config.disturbance()

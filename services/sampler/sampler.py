@@ -199,26 +199,36 @@ class CVAESampler:
                                 f"and pose MSE <= {self.mse_tol} ({n_pose} dropped); current configuration only")
         score = np.sum((cand - theta0) ** 2, axis=1) + np.sum(err**2, axis=1)
         order = np.argsort(score, kind="stable")
-        n_coll = 0
-        if self._collision is not None:
-            free, n_coll = self._collision.first_free(cand[order], K)
-            order = order[free]
-        else:
-            order = order[:K]
+        # Best first: refine (if asked) and then check self-collision on what will be returned;
+        # a candidate refined off its limits or colliding is dropped and the next one taken.
+        keep_th, keep_err = [], []
+        n_coll = n_ref = 0
+        pos = 0
+        while sum(len(t) for t in keep_th) < K and pos < len(order):
+            batch = order[pos: pos + K - sum(len(t) for t in keep_th)]
+            pos += len(batch)
+            th, er = cand[batch], err[batch]
+            if self.refine:
+                th, er = dls_refine(self.model, th, s, iters=self.refine_iters)
+                ok = self.model.within_limits(th)
+                n_ref += int(np.sum(~ok))
+                th, er = th[ok], er[ok]
+            if self._collision is not None and len(th):
+                free = ~self._collision.colliding(th)
+                n_coll += int(np.sum(~free))
+                th, er = th[free], er[free]
+            keep_th.append(th)
+            keep_err.append(er)
+        cand = np.concatenate(keep_th) if keep_th else np.zeros((0, NTHETA))
+        err = np.concatenate(keep_err) if keep_err else np.zeros((0, 6))
         self.last_counts = {"samples": self.n_samples, "off_limits": n_lim, "pose": n_pose, "collision": n_coll,
-                            "kept": int(len(order))}
-        if len(order) == 0:
+                            "refined_off_limits": n_ref, "kept": int(len(cand))}
+        if len(cand) == 0:
             return CandidateSet(theta0[None].copy(), np.zeros(1), True,
-                                f"all {self.n_samples - n_lim - n_pose} CVAE samples within limits and pose tolerance "
-                                f"are in self-collision; current configuration only")
-        cand, err = cand[order], err[order]
+                                f"none of the {self.n_samples - n_lim - n_pose} CVAE samples within limits and pose "
+                                f"tolerance survived ({n_coll} in self-collision, {n_ref} refined off limits); "
+                                f"current configuration only")
         note = (f"{len(cand)} of {self.n_samples} CVAE samples kept ({n_lim} off limits, "
-                f"{n_pose} pose MSE > {self.mse_tol}, {n_coll} in self-collision)")
-        if self.refine:
-            ref, rerr = dls_refine(self.model, cand, s, iters=self.refine_iters)
-            good = self.model.within_limits(ref)
-            # A refined candidate leaving the limits falls back to its unrefined version.
-            cand = np.where(good[:, None], ref, cand)
-            err = np.where(good[:, None], rerr, err)
-            note += f"; refined ({int(good.sum())} by {self.refine_iters} DLS steps)"
+                f"{n_pose} pose MSE > {self.mse_tol}, {n_coll} in self-collision"
+                + (f", {n_ref} refined off limits; refined by {self.refine_iters} DLS steps)" if self.refine else ")"))
         return CandidateSet(cand, np.max(np.abs(err), axis=1), False, note)

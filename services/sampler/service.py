@@ -17,33 +17,24 @@ from services.common.config import from_file_and_args
 from services.common.robot import FetchModel
 from services.common.service import Service
 from services.common.transport import TransportConfig, add_transport_args, transport_from_args
+from services.planner.candidates import GENERATORS, make_generator
 
 log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
 class SamplerConfig:
-    """robot : key prefix. generator : 'nullspace' or 'cvae'. k : default candidates per
-    request. workers : queryable threads."""
+    """robot : key prefix. generator : 'cvae' (refined onto the exact pose), 'cvae-raw' or
+    'nullspace'. k : default candidates per request. workers : queryable threads."""
 
     robot: str = "fetch"
-    generator: str = "nullspace"
+    generator: str = "cvae"
     k: int = 20
     workers: int = 1
 
     def __post_init__(self):
-        if self.generator not in ("nullspace", "cvae"):
-            raise ValueError(f"generator: expected 'nullspace' or 'cvae' but found {self.generator!r}")
-
-
-def make_generator(name: str, model: FetchModel):
-    if name == "cvae":
-        from services.sampler.sampler import CVAESampler
-
-        return CVAESampler(fetch_model=model)
-    from services.planner.candidates import NullSpaceGenerator
-
-    return NullSpaceGenerator(model)
+        if self.generator not in GENERATORS:
+            raise ValueError(f"generator: expected one of {list(GENERATORS)} but found {self.generator!r}")
 
 
 def serve(cfg: SamplerConfig, transport: TransportConfig) -> None:
@@ -66,7 +57,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="darc sampler", description=__doc__.splitlines()[0])
     p.add_argument("--config", help="TOML file with a [sampler] table")
     p.add_argument("--robot")
-    p.add_argument("--generator", choices=("nullspace", "cvae"))
+    p.add_argument("--generator", choices=GENERATORS)
     p.add_argument("-v", "--verbose", action="store_true")
     add_transport_args(p)
     args = p.parse_args(argv)

@@ -166,6 +166,7 @@ def serve(cfg: SimulatorConfig, transport: TransportConfig) -> dict | None:
         svc.wait(0.5)  # let the peers' subscriptions reach us
         published: dict[int, float] = {}
         late = 0
+        degraded = 0
         method = None
         commanded = np.full((cfg.steps, 9), np.nan)
         period = 1.0 / (cfg.rate_hz or 1.0 / cfg.dt)
@@ -197,6 +198,7 @@ def serve(cfg: SimulatorConfig, transport: TransportConfig) -> dict | None:
                 break
             if cmd is not None:
                 method = cmd["method"]
+                degraded += int(bool(cmd.get("degraded", False)))
                 commanded[k] = cmd["u"]
                 sim.apply(cmd["u"], cmd["theta_bar"])
             else:
@@ -213,7 +215,7 @@ def serve(cfg: SimulatorConfig, transport: TransportConfig) -> dict | None:
         summary = {"scenario": cfg.scenario, "seed": cfg.seed, "steps": sim.t, "total_cost": sim.total_cost(),
                    "tracking_error": sim.tracking_error(), "saturated_steps": sim.saturated,
                    "missed": late if cfg.clock == "realtime" else sim.missed,
-                   "done": sim.done}
+                   "degraded_steps": degraded, "done": sim.done}
         if method:
             summary["method"] = method
         if len(lat):
