@@ -189,6 +189,7 @@ def build_parser() -> argparse.ArgumentParser:
     u.set_defaults(func=_cmd_up)
     for name in SERVICE_MAINS:
         sub.add_parser(name, help=f"run the {name} service (darc {name} --help)", add_help=False)
+    sub.add_parser("certs", help="darc certs --out DIR: test CA + certificates for the secure profile", add_help=False)
     sub.add_parser("dataset", help="darc dataset cvae --samples N --seed S --out FILE.npz (DESIGN decision 7)",
                    add_help=False)
     sub.add_parser("train", help="retrain a shipped model: darc train cvae|lstm [flags] (see models/*/card.json)",
@@ -200,6 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                    help="endpoint to connect to (default: every service of the embedded mesh on loopback)")
     q.add_argument("--timeout", type=float, default=3.0)
+    q.add_argument("--secure", default=None, metavar="CERTS_DIR", help="secure profile (client identity)")
     q.set_defaults(func=_cmd_plan)
 
     h = sub.add_parser("health", help="health of the running services")
@@ -207,6 +209,7 @@ def build_parser() -> argparse.ArgumentParser:
     h.add_argument("--robot", default="fetch")
     h.add_argument("--connect", action="append", default=None, metavar="ENDPOINT")
     h.add_argument("--timeout", type=float, default=2.0)
+    h.add_argument("--secure", default=None, metavar="CERTS_DIR", help="secure profile (client identity)")
     h.set_defaults(func=_cmd_health)
 
     m = sub.add_parser("model", help="robot model facts")
@@ -230,7 +233,7 @@ SERVICE_MAINS = {
 def _cmd_plan(args: argparse.Namespace) -> int:
     from services.client import PlanError, PlannerClient
 
-    with PlannerClient(robot=args.robot, connect=args.connect, timeout=args.timeout) as c:
+    with PlannerClient(robot=args.robot, connect=args.connect, timeout=args.timeout, secure=args.secure) as c:
         try:
             reply = c.plan_json(args.json)
         except PlanError as exc:
@@ -244,7 +247,7 @@ def _cmd_health(args: argparse.Namespace) -> int:
     from services.client import PlanError, PlannerClient
 
     out = {}
-    with PlannerClient(robot=args.robot, connect=args.connect, timeout=args.timeout) as c:
+    with PlannerClient(robot=args.robot, connect=args.connect, timeout=args.timeout, secure=args.secure) as c:
         for name in args.services or c.alive():
             try:
                 out[name] = c.health(name)
@@ -269,6 +272,10 @@ def main(argv: list[str] | None = None) -> int:
     if len(argv) >= 2 and argv[0] == "train" and argv[1] in TRAIN_MAINS:  # darc train cvae|lstm [flags]
         importlib.import_module(TRAIN_MAINS[argv[1]]).train_main(argv[2:])
         return 0
+    if argv and argv[0] == "certs":  # darc certs [--out DIR]
+        from services.common.certs import main as certs_main
+
+        return certs_main(argv[1:])
     if len(argv) >= 2 and argv[0] == "dataset" and argv[1] == "cvae":  # darc dataset cvae [flags]
         from services.sampler.dataset import main as dataset_main
 

@@ -25,12 +25,13 @@ class PlanError(RuntimeError):
 
 
 class PlannerClient:
-    def __init__(self, robot: str = "fetch", connect=None, timeout: float = 2.0, transport: TransportConfig | None = None):
+    def __init__(self, robot: str = "fetch", connect=None, timeout: float = 2.0, transport: TransportConfig | None = None,
+                 secure: str | None = None):
         self.robot = keys.check_robot(robot)
         self.timeout = timeout
         if transport is None:
             eps = tuple(connect) if connect else tuple(loopback(p) for p in DEFAULT_PORTS.values() if p)
-            transport = TransportConfig(mode="peer", connect=eps)
+            transport = TransportConfig(mode="peer", connect=eps, secure=secure, identity="client")
         self.session = zenoh.open(transport.to_zenoh())
 
     def _get(self, key: str, payload: bytes, encoding) -> tuple[bytes, bool]:

@@ -43,6 +43,8 @@ def service_args(name: str, a: argparse.Namespace) -> list[str]:
     common = ["--robot", a.robot]
     if a.config:
         common += ["--config", a.config]
+    if a.secure:
+        common += ["--secure", a.secure]
     if name == "simulator":
         out = ["--scenario", a.scenario, "--steps", str(a.steps), "--seed", str(a.seed), "--eta", str(a.eta),
                "--clock", a.clock, "--plant", a.plant, "--q", str(a.q)]
@@ -144,7 +146,8 @@ def run(a: argparse.Namespace) -> int:
 
     la = Launcher(a)
     transport = TransportConfig(listen=(loopback(a.base_port + OFFSET["launcher"]),),
-                                connect=tuple(loopback(a.base_port + OFFSET[n]) for n in ORDER))
+                                connect=tuple(loopback(a.base_port + OFFSET[n]) for n in ORDER),
+                                secure=a.secure, identity="client")
     done = threading.Event()
     result: dict = {}
 
@@ -238,5 +241,7 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--logdir", default=None)
     p.add_argument("--timeout", type=float, default=0.0, help="give up after this many seconds (0: never)")
     p.add_argument("--keep", action="store_true", help="keep the services up after the episode until Ctrl-C")
+    p.add_argument("--secure", default=None, metavar="CERTS_DIR",
+                   help="secure profile: mutual TLS + access control (certificates from 'darc certs')")
     p.add_argument("--json", action="store_true")
     p.add_argument("--verbose", action="store_true", help="services log to this terminal")

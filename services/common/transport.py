@@ -11,12 +11,17 @@ from __future__ import annotations
 import argparse
 import json
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import zenoh
 
 #: Loopback ports of the embedded default, one per service.
 DEFAULT_PORTS = {"simulator": 7451, "predictor": 7452, "sampler": 7453, "planner": 7454, "bridge": 7455,
                  "client": 0}
+
+
+ACL_FILE = Path(__file__).resolve().parents[2] / "deploy" / "secure" / "acl.json5"
+"""Access control of the secure profile."""
 
 
 def loopback(port: int) -> str:
@@ -36,7 +41,9 @@ class TransportConfig:
 
     mode : 'peer' or 'client'. listen / connect : endpoints. multicast : multicast scouting.
     zenoh_config : path of a Zenoh JSON5 config file applied first (then the fields above,
-    when given, override it).
+    when given, override it). secure : a directory made by ``darc certs``: the endpoints
+    become ``tls/``, the node presents ``<identity>.pem``, requires its peers' certificates
+    (mutual TLS) and enforces ``deploy/secure/acl.json5``.
     """
 
     mode: str = "peer"
@@ -45,6 +52,8 @@ class TransportConfig:
     multicast: bool = False
     zenoh_config: str | None = None
     extra: dict = field(default_factory=dict)
+    secure: str | None = None
+    identity: str = "client"
 
     def __post_init__(self):
         if self.mode not in ("peer", "client", "router"):
@@ -53,14 +62,28 @@ class TransportConfig:
             if "/" not in ep:
                 raise ValueError(f"endpoint: expected PROTOCOL/ADDRESS (e.g. tcp/127.0.0.1:7447) but found {ep!r}")
 
+    def _endpoints(self, eps: tuple[str, ...]) -> list[str]:
+        return [("tls/" + e[4:]) if self.secure and e.startswith("tcp/") else e for e in eps]
+
     def to_zenoh(self) -> zenoh.Config:
         conf = zenoh.Config.from_file(self.zenoh_config) if self.zenoh_config else zenoh.Config()
+        if self.secure:
+            d = Path(self.secure)
+            for f in ("ca.pem", f"{self.identity}.pem", f"{self.identity}.key"):
+                if not (d / f).is_file():
+                    raise ValueError(f"secure: expected {d / f} (run 'darc certs --out {d}') but found no file")
+            key, cert = str(d / f"{self.identity}.key"), str(d / f"{self.identity}.pem")
+            conf.insert_json5("transport/link/tls", json.dumps({
+                "root_ca_certificate": str(d / "ca.pem"), "enable_mtls": True, "verify_name_on_connect": False,
+                "listen_private_key": key, "listen_certificate": cert,
+                "connect_private_key": key, "connect_certificate": cert}))
+            conf.insert_json5("access_control", ACL_FILE.read_text())
         if not self.zenoh_config or self.mode != "peer":
             conf.insert_json5("mode", json.dumps(self.mode))
         if self.listen:
-            conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+            conf.insert_json5("listen/endpoints", json.dumps(self._endpoints(self.listen)))
         if self.connect:
-            conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+            conf.insert_json5("connect/endpoints", json.dumps(self._endpoints(self.connect)))
         if not self.zenoh_config:
             conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast))
         for k, v in self.extra.items():
@@ -80,6 +103,8 @@ def add_transport_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--mode", choices=("peer", "client"), default="peer")
     g.add_argument("--zenoh-config", default=None, metavar="FILE", help="Zenoh JSON5 configuration file")
     g.add_argument("--multicast", action="store_true", help="enable multicast scouting (off by default)")
+    g.add_argument("--secure", default=None, metavar="CERTS_DIR",
+                   help="secure profile: mutual TLS with certificates from 'darc certs' + access control")
 
 
 def transport_from_args(args: argparse.Namespace, service: str) -> TransportConfig:
@@ -91,4 +116,4 @@ def transport_from_args(args: argparse.Namespace, service: str) -> TransportConf
     else:
         listen, connect = tuple(args.listen or ()), tuple(args.connect or ())
     return TransportConfig(mode=args.mode, listen=listen, connect=connect, multicast=args.multicast,
-                           zenoh_config=args.zenoh_config)
+                           zenoh_config=args.zenoh_config, secure=args.secure, identity=service)
