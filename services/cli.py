@@ -60,6 +60,14 @@ def _cmd_bench(args: argparse.Namespace) -> int:
               f"{res['rate_hz']:g} Hz, {res['steps']} steps: missed {res['missed']}, state->command "
               f"p50 {res['p50_ms']:.2f} ms, p99 {res['p99_ms']:.2f} ms")
         return 0 if res.get("ok", True) else 1
+    if args.target == "plan-load":
+        from services.planner.load import bench_plan_load
+
+        res = bench_plan_load(clients=args.clients, rate=args.rate if args.rate != 100.0 else 1000.0,
+                              seconds=args.seconds if args.seconds != 60.0 else 30.0, base_port=args.base_port,
+                              workers=args.workers)
+        print(json.dumps(res) if args.json else json.dumps(res, indent=1))
+        return 0 if res["mismatched"] == 0 and res["lost"] == 0 and res["errors"] == 0 else 1
     if args.target == "pool":
         from services.planner.bench import bench_pool
 
@@ -161,9 +169,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=_cmd_run)
 
     b = sub.add_parser("bench", help="benchmarks")
-    b.add_argument("target", choices=("planner", "loop", "pool", "predictor", "sampler"))
-    b.add_argument("--rate", type=float, default=100.0, help="loop: realtime rate (Hz)")
-    b.add_argument("--seconds", type=float, default=60.0, help="loop: duration")
+    b.add_argument("target", choices=("planner", "loop", "pool", "predictor", "sampler", "plan-load"))
+    b.add_argument("--clients", type=int, default=4, help="plan-load: concurrent clients")
+    b.add_argument("--workers", type=int, default=1, help="plan-load: planner queryable workers")
+    b.add_argument("--rate", type=float, default=100.0, help="loop: realtime rate (Hz); plan-load: total queries/s (default 1000)")
+    b.add_argument("--seconds", type=float, default=60.0, help="loop: duration (plan-load default 30)")
     b.add_argument("--method", default="PO-HU", help="loop: planner method")
     b.add_argument("--generator", default="cvae", help="loop: sampler generator")
     b.add_argument("--base-port", type=int, default=7450)

@@ -16,7 +16,7 @@ import zenoh
 from proto import codec, keys
 from services.common.transport import TransportConfig, loopback
 from services.launcher import OFFSET, endpoints
-from tests.test_services import PY, free_base_port, stop
+from tests.test_services import PY, free_base_port, stop, stop_all
 
 NAMES = ("sampler", "predictor", "planner", "simulator")
 
@@ -116,9 +116,7 @@ def test_kill_and_restart_every_service_mid_episode(tmp_path):
         assert procs["simulator"].wait(timeout=60) == 0
     finally:
         w.close()
-        for n, p in procs.items():
-            if p.poll() is None:
-                stop(p)
+        stop_all({n: p for n, p in procs.items() if p.poll() is None})
     tr = np.load(trace)
     u = tr["u_applied"]
     assert len(u) == 400

@@ -17,7 +17,7 @@ from services.launcher import OFFSET
 from services.simulator.episode import THETA_GIVEN
 from tests.fuzz import malformed
 from tests.test_faults import NAMES, Watch, launch
-from tests.test_services import free_base_port, stop
+from tests.test_services import free_base_port, stop_all
 
 N_PER_INPUT = 10_000
 N_HEALTH = 1_000
@@ -92,5 +92,5 @@ def test_fuzz_every_input(tmp_path):
         session.close()
         client.close()
         w.close()
-        codes = {n: stop(p) for n, p in procs.items()}
+        codes = stop_all(procs)
     assert all(c == 0 for c in codes.values()), codes

@@ -57,6 +57,17 @@ def stop(p: subprocess.Popen, timeout: float = 10.0) -> int:
         raise AssertionError(f"{p.args[2]} did not stop on SIGINT within {timeout} s")
 
 
+def stop_all(procs) -> dict:
+    """Stop every process (SIGINT, then SIGKILL); return their exit codes, killed ones as None."""
+    codes = {}
+    for name, p in procs.items():
+        try:
+            codes[name] = stop(p)
+        except AssertionError:
+            codes[name] = None
+    return codes
+
+
 def wait_alive(client: PlannerClient, names, timeout: float = 30.0) -> None:
     end = time.monotonic() + timeout
     while time.monotonic() < end:
@@ -98,7 +109,7 @@ def planner_services():
         yield client, procs
     finally:
         client.close()
-        codes = {n: stop(p) for n, p in procs.items()}
+        codes = stop_all(procs)
         assert codes == {n: 0 for n in names}, codes
 
 
@@ -225,3 +236,13 @@ def test_realtime_deadman_stops_the_robot(tmp_path):
     moving = np.flatnonzero(np.abs(ua[:, 0]) > 0)
     assert len(moving) >= 10 and moving.max() <= 21  # nothing applied beyond 2 periods after the last command
     assert np.all(ua[23:] == 0.0)
+
+
+def test_plan_load_no_lost_or_mismatched_replies():
+    """darc bench plan-load's machinery at a modest rate: every query answered by its own reply."""
+    from services.planner.load import bench_plan_load
+
+    res = bench_plan_load(clients=2, rate=100.0, seconds=3.0, base_port=free_base_port())
+    assert res["sent"] >= 290
+    assert res["mismatched"] == 0 and res["errors"] == 0 and res["lost"] == 0, res
+    assert res["answered"] == res["sent"]

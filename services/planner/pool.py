@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 import threading
-from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 
 import numpy as np
@@ -35,7 +35,22 @@ def planner_config_for(base: PlannerConfig, req: dict) -> PlannerConfig:
     return replace(base, **kw) if kw else base
 
 
+_WD_CACHE: dict = {}
+
+
 def _weights_dist(cfg: PlannerConfig, req: dict) -> tuple[CostWeights, Disturbance]:
+    """Validated weights and disturbance of a request (cached: validating Q, R, Sigma costs
+    more than planning)."""
+    key = (cfg,) + tuple(req[k].tobytes() if k in req else None for k in ("Q", "R", "alpha", "Sigma"))
+    hit = _WD_CACHE.get(key)
+    if hit is None:
+        if len(_WD_CACHE) > 256:
+            _WD_CACHE.clear()
+        hit = _WD_CACHE[key] = _build_weights_dist(cfg, req)
+    return hit
+
+
+def _build_weights_dist(cfg: PlannerConfig, req: dict) -> tuple[CostWeights, Disturbance]:
     w = cfg.weights()
     Q = req.get("Q", w.Q)
     R = req.get("R", w.R)
@@ -117,10 +132,17 @@ class PlanPool:
         if size < 1:
             raise DarcValueError(f"workers: expected >= 1 but found {size}")
         self.kind, self.size, self.base, self.generator = kind, size, base, generator
-        self._ex = ProcessPoolExecutor(max_workers=size) if kind == "process" else ThreadPoolExecutor(max_workers=size)
+        self._ex = ProcessPoolExecutor(max_workers=size) if kind == "process" else None
+        self._slots = threading.Semaphore(size)
 
     def plan(self, req: dict, forecast: dict | None) -> dict:
-        return plan_reply(self.base, req, forecast, self.generator, self._ex.submit)
+        """Thread kind: evaluated in the calling thread, at most ``size`` at a time (the
+        queryable runs ``size`` worker threads); process kind: in a worker process."""
+        if self._ex is not None:
+            return plan_reply(self.base, req, forecast, self.generator, self._ex.submit)
+        with self._slots:
+            return plan_reply(self.base, req, forecast, self.generator)
 
     def close(self) -> None:
-        self._ex.shutdown(cancel_futures=True)
+        if self._ex is not None:
+            self._ex.shutdown(cancel_futures=True)
