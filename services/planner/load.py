@@ -33,8 +33,8 @@ def bench_plan_load(clients: int = 4, rate: float = 1000.0, seconds: float = 30.
         s0 = FetchModel().fk(theta0)
         rng = np.random.default_rng(0)
         deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:  # wait for the planner to answer
-            if any(r.ok is not None for r in session.get(keys.health("fetch", "planner"), timeout=0.5)):
+        while time.monotonic() < deadline:  # wait until the planner is ready (its liveliness token)
+            if any(r.ok is not None for r in session.liveliness().get(keys.alive("fetch", "planner"), timeout=0.5)):
                 break
             time.sleep(0.2)
         lock = threading.Lock()

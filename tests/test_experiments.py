@@ -1,0 +1,129 @@
+"""The Section 5.2 experiment pipeline end to end on a reduced grid (never the paper's numbers):
+statistics, the episode wrapper against run_episode, the cached/resumable runner with a process
+pool, report + figures, the services path and two Zenoh workers against the local run."""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from experiments import table3
+from experiments.episodes import make_spec, run_local, run_services
+from experiments.stats import paired_t, sign_flip, t_two_sided_p
+
+PY = sys.executable
+
+
+def test_t_distribution_and_paired_tests():
+    assert abs(t_two_sided_p(1.0, 1) - 0.5) < 1e-12  # Cauchy
+    for t in (0.3, 1.5, 4.0):  # df = 2 closed form
+        assert abs(t_two_sided_p(t, 2) - (1 - t / math.sqrt(2 + t * t))) < 1e-12
+    assert abs(t_two_sided_p(2.228138852, 10) - 0.05) < 1e-6
+    assert paired_t([1, 2, 3], [1, 2, 3])["p"] == 1.0
+    assert paired_t([2, 3, 4], [1, 2, 3])["p"] == 0.0
+    r = paired_t([1, 2, 3, 4], [0, 1, 1, 1])
+    assert abs(r["t"] - 1.75 / (math.sqrt(2.75 / 3) / 2)) < 1e-12 and 0.03 < r["p"] < 0.04
+    assert sign_flip([1, 2, 3, 4], [0, 1, 1, 1]) == 2 / 16
+
+
+def test_episode_wrapper_equals_run_episode_and_splits_eq20():
+    from services.simulator.episode import run_episode
+    from experiments.episodes import episode_config
+
+    a = make_spec("A", "nominal", "PO-HU", 8, 1500.0, 0.3, 2, 25)
+    b = make_spec("A", "nominal", "PO-HU", 8, 1500.0, 0.3, 5, 25)
+    ra, rb, ra2 = run_local(a), run_local(b), run_local(a)  # the cached planner is reused across seeds
+    ref = run_episode(episode_config(a))
+    assert ra["total_cost"] == ra2["total_cost"] == ref.total_cost
+    assert ra["tracking_error"] == ref.tracking_error and rb["total_cost"] != ra["total_cost"]
+    assert abs(ra["tracking"] + ra["control"] + ra["pose"] - ra["total_cost"]) < 1e-9
+    assert ra["pose_check_abs"] < 1e-9  # pose term == kappa tau^2 |u_bar|^2
+    assert ra["pose"] >= 0 and ra["control_tracking_only"] > 0 and len(ra["cost_steps"]) == 25
+    assert len(ra["ee_xyz"]) == 3 and len(ra["r_xyz"][0]) == 26
+    assert a["drift"] == "add" and make_spec("A", "lstm", "PO-HU", 4, 1500, 0.3, 0, 5)["drift"] == "mean"
+
+
+def test_pipeline_reduced_grid_cached_and_resumable(tmp_path):
+    argv = ["--trials", "2", "--steps", "12", "--methods", "PO-HU,NPO-HU,NPO-NHU", "--trajs", "A_N,B_P",
+            "--qs", "1500", "--etas", "0.3", "--workers", "2", "--t5-repeats", "3", "--out", str(tmp_path),
+            "--no-progress"]
+    assert table3.main(argv) == 0
+    res = json.loads((tmp_path / "results.json").read_text())
+    cells = res["table3"]["cells"]
+    assert set(cells) == {"A_N|1500|0.3", "B_P|1500|0.3"}
+    st = cells["A_N|1500|0.3"]["NPO-HU"]
+    assert st["total_cost"]["n"] == 2 and "vs_PO-HU" in st and 0 <= st["vs_PO-HU"]["p"] <= 1
+    # P mode, forecast-as-mean: NPO-HU and NPO-NHU are the same controller (Sigma only shifts J*)
+    p = cells["B_P|1500|0.3"]
+    assert p["NPO-HU"]["total_cost"]["mean"] == p["NPO-NHU"]["total_cost"]["mean"]
+    assert set(res["table4"]["cells"]) == {"A_N", "B_P"} and set(res["table4"]["cells"]["A_N"]) == {"1", "4", "6", "8"}
+    assert set(res["table5"]["cells"]) == {str(h) for h in table3.T5_HORIZONS}
+    assert res["timing"]["episodes_run"] == 2 * 3 * 2
+    report = (tmp_path / "REPORT.md").read_text()
+    assert "Trials per cell: 2" in report and "Table 3" in report and "Claims" in report
+    for f in ("fig5_tracking.png", "fig6_cost.png"):
+        assert (tmp_path / "figures" / f).stat().st_size > 10_000
+    # local run of the same spec equals what the pool produced and cached
+    loc = run_local(make_spec("A", "nominal", "NPO-HU", 8, 1500.0, 0.3, 1, 12))
+    cache = table3.Cache(tmp_path / "cache")
+    spec = make_spec("A", "nominal", "NPO-HU", 8, 1500.0, 0.3, 1, 12)
+    assert cache.cell(table3.cell_config(spec, "local"))["results"]["1"]["total_cost"] == loc["total_cost"]
+    # a second run takes everything from the cache (more trials would only run the new seeds)
+    assert table3.main(argv + ["--parts", "table3"]) == 0
+    res2 = json.loads((tmp_path / "results.json").read_text())
+    assert res2["timing"]["episodes_run"] == 0
+    assert res2["table3"]["cells"] == {k: v for k, v in res["table3"]["cells"].items()}
+
+
+def test_via_services_equals_local():
+    for spec in (make_spec("A", "nominal", "PO-HU", 8, 1500.0, 0.3, 3, 12),
+                 make_spec("B", "lstm", "NPO-HU", 4, 1100.0, 0.6, 1, 12)):
+        srv, loc = run_services(spec), run_local(spec)
+        assert abs(srv["total_cost"] - loc["total_cost"]) <= 1e-9 * max(1.0, loc["total_cost"])
+        assert abs(srv["tracking_error"] - loc["tracking_error"]) < 1e-12
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_zenoh_workers_equal_local(tmp_path):
+    ports = [_free_port(), _free_port()]
+    procs = [subprocess.Popen([PY, "-m", "experiments.worker", "--id", f"t{i}", "--listen", f"tcp/127.0.0.1:{p}"],
+                              stdout=subprocess.DEVNULL, stderr=open(tmp_path / f"w{i}.log", "w"), start_new_session=True)
+             for i, p in enumerate(ports)]
+    try:
+        argv = ["--trials", "3", "--steps", "10", "--methods", "PO-HU,NPO-HU", "--trajs", "A_N", "--qs", "1500",
+                "--etas", "0.3", "--parts", "table3", "--dispatch", "zenoh", "--min-workers", "2", "--no-cache",
+                "--no-progress", "--out", str(tmp_path / "out")]
+        for p in ports:
+            argv += ["--connect", f"tcp/127.0.0.1:{p}"]
+        assert table3.main(argv) == 0, "".join((tmp_path / f"w{i}.log").read_text() for i in range(2))
+        res = json.loads((tmp_path / "out" / "results.json").read_text())
+        counts = res["dispatch_counts"]
+        assert set(counts) == {"t0", "t1"} and sum(counts.values()) == 6 and min(counts.values()) >= 1
+        for m in ("PO-HU", "NPO-HU"):
+            loc = [run_local(make_spec("A", "nominal", m, 8, 1500.0, 0.3, s, 10))["total_cost"] for s in range(3)]
+            st = res["table3"]["cells"]["A_N|1500|0.3"][m]["total_cost"]
+            assert abs(st["mean"] - float(np.mean(loc))) < 1e-9 and abs(st["std"] - float(np.std(loc, ddof=1))) < 1e-9
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for p in procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+    assert all(p.returncode == 0 for p in procs), [p.returncode for p in procs]
