@@ -27,7 +27,7 @@ from services.common.transport import TransportConfig, loopback
 log = logging.getLogger(__name__)
 
 ORDER = ("sampler", "predictor", "planner", "simulator")
-OFFSET = {"simulator": 1, "predictor": 2, "sampler": 3, "planner": 4, "launcher": 9}
+OFFSET = {"simulator": 1, "predictor": 2, "sampler": 3, "planner": 4, "bridge": 5, "launcher": 9}
 
 
 def endpoints(base_port: int, name: str, names=ORDER) -> list[str]:
@@ -69,6 +69,8 @@ def service_args(name: str, a: argparse.Namespace) -> list[str]:
         return common + ["--backend", a.backend, "--scenario", a.scenario, "--steps", str(a.steps)]
     if name == "sampler":
         return common + ["--generator", a.generator]
+    if name == "bridge":
+        return common + (["--rate", str(a.rate)] if a.rate else [])
     raise ValueError(name)
 
 
@@ -78,11 +80,13 @@ class Launcher:
     def __init__(self, a: argparse.Namespace):
         self.a = a
         self.procs: dict[str, subprocess.Popen] = {}
+        self.order = ORDER if not a.bridge else ("sampler", "predictor", "planner", "bridge")
         self.logdir = Path(a.logdir or tempfile.mkdtemp(prefix="darc-up-"))
         self.logdir.mkdir(parents=True, exist_ok=True)
 
     def start(self, name: str) -> subprocess.Popen:
-        cmd = [sys.executable, "-m", f"services.{name}"] + service_args(name, self.a) + endpoints(self.a.base_port, name)
+        cmd = ([sys.executable, "-m", f"services.{name}"] + service_args(name, self.a)
+               + endpoints(self.a.base_port, name, self.order))
         err = None if self.a.verbose else open(self.logdir / f"{name}.log", "w")
         log.info("starting %s: %s", name, " ".join(cmd))
         p = subprocess.Popen(cmd, stdout=err or None, stderr=subprocess.STDOUT if err else None,
@@ -139,11 +143,35 @@ def bench_loop(rate: float = 100.0, seconds: float = 60.0, method: str = "PO-HU"
             "p99_ms": res.get("latency_p99_ms"), "method": method, "generator": generator, "ok": True}
 
 
+def run_bridge(a: argparse.Namespace) -> int:
+    """``darc up --bridge``: the services with the ROS 2 bridge in the simulator's place, until
+    Ctrl-C (a real robot has no episode end)."""
+    la = Launcher(a)
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    try:
+        for name in la.order:
+            la.start(name)
+        print(f"services + bridge up (logs in {la.logdir}); Ctrl-C stops them", file=sys.stderr)
+        while not stop.wait(0.5):
+            dead = {n: p.returncode for n, p in la.procs.items() if p.poll() is not None}
+            if dead:
+                print(f"darc up: service(s) exited: {dead}; logs in {la.logdir}", file=sys.stderr)
+                return 1
+    finally:
+        codes = la.stop()
+    bad = {n: c for n, c in codes.items() if c not in (0, -signal.SIGINT, 130)}
+    return 1 if bad else 0
+
+
 def run(a: argparse.Namespace) -> int:
     import zenoh
 
     from proto import codec
 
+    if a.bridge:
+        return run_bridge(a)
     la = Launcher(a)
     transport = TransportConfig(listen=(loopback(a.base_port + OFFSET["launcher"]),),
                                 connect=tuple(loopback(a.base_port + OFFSET[n]) for n in ORDER),
@@ -241,6 +269,8 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--logdir", default=None)
     p.add_argument("--timeout", type=float, default=0.0, help="give up after this many seconds (0: never)")
     p.add_argument("--keep", action="store_true", help="keep the services up after the episode until Ctrl-C")
+    p.add_argument("--bridge", action="store_true",
+                   help="a real robot: the ROS 2 bridge (rmw_zenoh) replaces the simulator; runs until Ctrl-C")
     p.add_argument("--secure", default=None, metavar="CERTS_DIR",
                    help="secure profile: mutual TLS + access control (certificates from 'darc certs')")
     p.add_argument("--json", action="store_true")

@@ -246,3 +246,18 @@ def test_plan_load_no_lost_or_mismatched_replies():
     assert res["sent"] >= 290
     assert res["mismatched"] == 0 and res["errors"] == 0 and res["lost"] == 0, res
     assert res["answered"] == res["sent"]
+
+
+def test_up_with_the_bridge_in_the_simulators_place(tmp_path):
+    """darc up --bridge starts the services with the ROS 2 bridge instead of the simulator and
+    stops them all on SIGINT."""
+    base = free_base_port()
+    p = subprocess.Popen([PY, "-m", "services.cli", "up", "--bridge", "--base-port", str(base), "--logdir", str(tmp_path)],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        with PlannerClient(connect=[loopback(base + OFFSET[n]) for n in ("planner", "bridge")], timeout=3.0) as c:
+            wait_alive(c, ("bridge", "planner", "sampler", "predictor"), timeout=60)
+            assert "simulator" not in c.alive()
+    finally:
+        assert stop(p, timeout=30) == 0
+    assert (tmp_path / "bridge.log").exists() and not (tmp_path / "simulator.log").exists()
