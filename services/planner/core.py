@@ -261,21 +261,32 @@ class Planner:
             J_star = self._evaluate(B, d, e0, self.weights, self.dist, cH)
         return Evaluation(J_star, int(np.argmin(J_star)), B, e0, d, cH)
 
+    def wants_candidates(self) -> bool:
+        """Whether this step (``self.step``) evaluates a candidate set from the generator."""
+        return self.method.pose_optimisation and self.step % self.method.period == 0
+
+    def candidate_set(self, theta0: np.ndarray):
+        """This step's candidate draw (the generator seeded by :func:`candidate_seed`); a service
+        can fetch it ahead of the forecast and pass it to :meth:`plan` as ``pregenerated``."""
+        return self.generator.generate(theta0, self.method.n_candidates, candidate_seed(self.seed, self.step))
+
     def plan(self, theta0: np.ndarray, base_xy: np.ndarray, r_window: np.ndarray,
-             candidates: np.ndarray | None = None) -> PlanResult:
+             candidates: np.ndarray | None = None, pregenerated=None) -> PlanResult:
         """One planning step.
 
         theta0 : (8,) current configuration. base_xy : (2,) base position (inertial frame).
         r_window : (H+1, 6) reference: the observed human pose r(0) followed by the nominal or
         forecast poses r~(1..H) (only differences r~(k) - r~(k+1) enter besides r(0)).
         candidates : (N, 8) optional explicit candidate set (overrides the generator).
+        pregenerated : this step's :meth:`candidate_set`, already drawn (used instead of calling
+        the generator when the step does pose optimisation).
         """
         cfg, meth = self.config, self.method
         t0 = time.perf_counter()
         theta0 = check_array("theta0", theta0, (NTHETA,))
         base_xy = check_array("base_xy", base_xy, (2,))
         r_window = check_array("r_window", r_window, (cfg.H + 1, NPOSE))
-        do_po = meth.pose_optimisation and (self.step % meth.period == 0)
+        do_po = self.wants_candidates()
         note = ""
         fallback = False
         if candidates is not None:
@@ -284,7 +295,7 @@ class Planner:
                 raise DarcValueError("candidates: expected at least one row but found shape (0, 8)")
             do_po = True
         elif do_po:
-            cs = self.generator.generate(theta0, meth.n_candidates, candidate_seed(self.seed, self.step))
+            cs = pregenerated if pregenerated is not None else self.candidate_set(theta0)
             cand, note, fallback = cs.theta, cs.note, cs.fallback
             if cfg.include_current and not cs.fallback:
                 cand = np.vstack([theta0[None], cand])

@@ -18,7 +18,8 @@ import argparse
 import logging
 import threading
 import time
-from dataclasses import dataclass, fields, replace
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -169,9 +170,15 @@ def serve(cfg: PlannerServiceConfig, transport: TransportConfig, ready: threadin
         put_cmd = svc.publisher(keys.command(cfg.robot), "command")
         pool = PlanPool(cfg.pool, cfg.workers, pc, generator=gen)
 
+        prefetch = ThreadPoolExecutor(max_workers=1, thread_name_prefix="planner-candidates")
+
         def on_state(msg: dict) -> None:
             k = msg["step"]
             t0 = time.perf_counter()
+            theta0 = np.concatenate([[msg["base"][2]], msg["arm"]])
+            planner.step = k
+            # the candidates depend on theta0 only: ask the sampler while the forecast is on its way
+            fut = prefetch.submit(planner.candidate_set, theta0) if planner.wants_candidates() else None
             fc = inputs.wait_forecast(k, cfg.forecast_timeout, lambda: svc.stopping, predictor_alive)
             notes = []
             if fc is not None:
@@ -181,13 +188,13 @@ def serve(cfg: PlannerServiceConfig, transport: TransportConfig, ready: threadin
                     win = window_constant_velocity(inputs.human, pc.H)
                 if win is None:
                     svc.reject("no_reference", f"state {k}: no forecast and no human pose yet; no command")
+                    if fut is not None:
+                        fut.result()
                     return
                 notes.append("predictor unavailable: constant-velocity extrapolation")
                 svc.degraded_reason = "predictor"
             t1 = time.perf_counter()
-            theta0 = np.concatenate([[msg["base"][2]], msg["arm"]])
-            planner.step = k
-            res = planner.plan(theta0, msg["base"][:2], win)
+            res = planner.plan(theta0, msg["base"][:2], win, pregenerated=fut.result() if fut is not None else None)
             sampler_down = res.fallback and not gen.available
             if sampler_down:
                 notes.append(res.note)
@@ -216,6 +223,7 @@ def serve(cfg: PlannerServiceConfig, transport: TransportConfig, ready: threadin
             ready.set()
         svc.run()
         pool.close()
+        prefetch.shutdown(cancel_futures=True)
 
 
 def main(argv=None) -> int:
