@@ -149,12 +149,7 @@ def serve(cfg: BridgeServiceConfig, transport: TransportConfig, ready: threading
                     svc.degraded_reason = "robot state stale" if tick.stale else ""
                     (log.warning if tick.stale else log.info)("bridge: robot state %s", "stale: withheld" if tick.stale else "fresh again")
                     was_stale = tick.stale
-                next_tick += period
-                delay = next_tick - time.monotonic()
-                if delay > 0:
-                    svc.wait(delay)
-                else:
-                    next_tick = time.monotonic()
+                next_tick = svc.wait_tick(next_tick, period)
             # leave the robot stopped
             for _ in range(3):
                 twist_pub.publish(twist_from_u([0.0] * 9))

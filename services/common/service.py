@@ -283,6 +283,16 @@ class Service:
         """Sleep up to ``seconds``; True if the service is stopping."""
         return self._stop.wait(seconds)
 
+    def wait_tick(self, next_tick: float, period: float) -> float:
+        """Sleep until ``next_tick + period`` (monotonic clock) and return it; when already
+        late, do not sleep and restart the clock from now (no burst of catch-up ticks)."""
+        next_tick += period
+        delay = next_tick - time.monotonic()
+        if delay > 0:
+            self.wait(delay)
+            return next_tick
+        return time.monotonic()
+
     def stop(self, *_args) -> None:
         self._stop.set()
 

@@ -183,12 +183,7 @@ def serve(cfg: SimulatorConfig, transport: TransportConfig) -> dict | None:
                 if cmd is None and not svc.stopping:
                     log.warning("no command for step %d within %.1f s: zero velocity", k, cfg.cmd_timeout)
             else:
-                next_tick += period
-                delay = next_tick - time.monotonic()
-                if delay > 0:
-                    svc.wait(delay)
-                else:
-                    next_tick = time.monotonic()
+                next_tick = svc.wait_tick(next_tick, period)
                 with box._cv:
                     cmd, recv = box.latest, box.recv_time
                 if cmd is not None and time.monotonic() - recv > 2 * period:
