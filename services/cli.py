@@ -183,7 +183,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.set_defaults(func=_cmd_bench)
 
     e = sub.add_parser("experiment", help="regenerate the paper's evaluations")
-    e.add_argument("target", choices=("predictor", "cvae"))
+    e.add_argument("target", choices=("predictor", "cvae", "table3"),
+                   help="table3: darc experiment table3 --help (Tables 3-5, Figures 5-6)")
     e.add_argument("--quick", action="store_true", help="cvae: a small run (for tests)")
     e.add_argument("--json", action="store_true")
     e.add_argument("--seeds", type=int, default=10, help="predictor: seeds of realised A/B paths")
@@ -199,6 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
     u.set_defaults(func=_cmd_up)
     for name in SERVICE_MAINS:
         sub.add_parser(name, help=f"run the {name} service (darc {name} --help)", add_help=False)
+    sub.add_parser("worker", help="experiment worker over Zenoh (darc worker --connect HOST:PORT)", add_help=False)
     sub.add_parser("certs", help="darc certs --out DIR: test CA + certificates for the secure profile", add_help=False)
     sub.add_parser("dataset", help="darc dataset cvae --samples N --seed S --out FILE.npz (DESIGN decision 7)",
                    add_help=False)
@@ -282,6 +284,21 @@ def main(argv: list[str] | None = None) -> int:
     if len(argv) >= 2 and argv[0] == "train" and argv[1] in TRAIN_MAINS:  # darc train cvae|lstm [flags]
         importlib.import_module(TRAIN_MAINS[argv[1]]).train_main(argv[2:])
         return 0
+    if len(argv) >= 2 and argv[0] == "experiment" and argv[1] == "table3":  # darc experiment table3 [flags]
+        from experiments.table3 import main as table3_main
+
+        return table3_main(argv[2:])
+    if argv and argv[0] == "worker":  # darc worker [--connect EP]: takes experiment episodes over Zenoh
+        import logging as _logging
+        import os
+
+        from experiments.worker import main as worker_main
+
+        code = worker_main(argv[1:])
+        _logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)  # native Zenoh threads must not hang interpreter shutdown
     if argv and argv[0] == "certs":  # darc certs [--out DIR]
         from services.common.certs import main as certs_main
 

@@ -1,0 +1,212 @@
+"""One experiment episode from a JSON-able *spec*, run in process or through the services.
+
+A spec is a flat dict (it travels as JSON to ``darc worker`` processes)::
+
+    {"scenario": "A", "predictor": "nominal", "method": "PO-HU", "H": 8, "q": 1500.0,
+     "eta": 0.3, "seed": 0, "steps": 500, "generator": "cvae", "drift": "add"}
+
+:func:`run_local` wraps :func:`services.simulator.episode.run_episode` (nothing is changed in
+the episode or planner); a :class:`RecordingPlanner` subclass records, per step, the tracking
+part ``u*(0)`` and the pose part ``u_bar`` of the command, so the report can split the control
+term of eq. (20). :func:`run_services` runs the same episode through the four services as
+processes over Zenoh in lockstep (``darc up``, kinematic plant) and returns its summary.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import signal
+import socket
+import time
+
+import numpy as np
+
+from services.planner.core import Planner, PlannerConfig
+
+SPEC_KEYS = ("scenario", "predictor", "method", "H", "q", "eta", "seed", "steps", "generator", "drift")
+
+#: Which episodes keep per-step traces (figures 5 and 6): a pure function of the spec, so that
+#: it is part of the cache key through :data:`TRACE_POLICY`.
+TRACE_POLICY = "v1: cost_steps if q=1500, eta=0.3; xyz paths if also seed<10 and method in PO-HU/NPO-NHU"
+FIG5_METHODS = ("PO-HU", "NPO-NHU")
+FIG5_TRIALS = 10
+
+
+def make_spec(scenario: str, predictor: str, method: str, H: int, q: float, eta: float, seed: int,
+              steps: int, generator: str = "cvae", drift: str | None = None) -> dict:
+    from services.cli import default_drift
+
+    return {"scenario": scenario, "predictor": predictor, "method": method, "H": int(H), "q": float(q),
+            "eta": float(eta), "seed": int(seed), "steps": int(steps), "generator": generator,
+            "drift": drift or default_drift(predictor)}
+
+
+def check_spec(spec: dict) -> dict:
+    missing = [k for k in SPEC_KEYS if k not in spec]
+    extra = [k for k in spec if k not in SPEC_KEYS]
+    if missing or extra:
+        raise ValueError(f"episode spec: missing {missing}, unknown {extra}")
+    return spec
+
+
+def planner_config(spec: dict) -> PlannerConfig:
+    return PlannerConfig(method=spec["method"], H=int(spec["H"]), q_weight=float(spec["q"]), eta=float(spec["eta"]),
+                         drift=spec["drift"], generator=spec["generator"])
+
+
+def episode_config(spec: dict):
+    from services.simulator.episode import EpisodeConfig
+
+    check_spec(spec)
+    return EpisodeConfig(scenario=spec["scenario"], steps=int(spec["steps"]), seed=int(spec["seed"]),
+                         planner=planner_config(spec), predictor=spec["predictor"])
+
+
+def keeps_costs(spec: dict) -> bool:
+    return float(spec["q"]) == 1500.0 and float(spec["eta"]) == 0.3
+
+
+def keeps_paths(spec: dict) -> bool:
+    return keeps_costs(spec) and int(spec["seed"]) < FIG5_TRIALS and spec["method"] in FIG5_METHODS
+
+
+class RecordingPlanner(Planner):
+    """A :class:`Planner` that records each step's ``u*(0)`` and ``u_bar`` (nothing else changes)."""
+
+    def reset(self, seed: int | None = None) -> None:
+        super().reset(seed)
+        self.u0: list[np.ndarray] = []
+        self.ubar: list[np.ndarray] = []
+
+    def plan(self, *args, **kw):
+        res = super().plan(*args, **kw)
+        self.u0.append(res.u_seq[0].copy())
+        self.ubar.append(res.u_bar.copy())
+        return res
+
+
+_MODEL = None
+_PLANNERS: dict = {}
+
+
+def _model():
+    global _MODEL
+    if _MODEL is None:
+        from services.common.robot import FetchModel
+
+        _MODEL = FetchModel()
+    return _MODEL
+
+
+def _planner(pc: PlannerConfig) -> RecordingPlanner:
+    """One planner per configuration per process (run_episode resets it with the episode seed;
+    a test checks that a reused planner gives the fresh planner's episode)."""
+    p = _PLANNERS.get(pc)
+    if p is None:
+        p = _PLANNERS[pc] = RecordingPlanner(pc, model=_model())
+    return p
+
+
+def _r(x, nd=6):
+    return [round(float(v), nd) for v in np.asarray(x).ravel()]
+
+
+def run_local(spec: dict, traces: bool | None = None) -> dict:
+    """Run ``spec`` in this process. Returns totals, the three terms of eq. (20) and timings.
+
+    terms : ``tracking = sum e'Qe``, ``control = sum u'Ru`` (u as applied, i.e. after the plant's
+    clipping, which is what eq. (20) charges in :class:`~services.simulator.episode.Simulation`),
+    ``pose = sum kappa |theta_bar* - theta|^2``. ``control_tracking_only = sum |u*(0)|^2_R``
+    (the planned tracking part alone, unclipped) and ``control_pose_only = sum |u_bar|^2_R``;
+    ``total_alt = tracking + control_tracking_only + pose`` is eq. (20) read with u(t) = u*(0).
+    """
+    from services.simulator.episode import run_episode
+
+    cfg = episode_config(spec)
+    pc = cfg.planner
+    planner = _planner(pc)
+    t0 = time.perf_counter()
+    res = run_episode(cfg, model=_model(), planner=planner)
+    wall = time.perf_counter() - t0
+    w = pc.weights()
+    tracking = float(np.einsum("ti,ij,tj->", res.e, w.Q, res.e))
+    control = float(np.einsum("ti,ij,tj->", res.u, w.R, res.u))
+    pose = float(res.total_cost - tracking - control)
+    u0 = np.asarray(planner.u0)
+    ubar = np.asarray(planner.ubar)
+    pose_check = float(pc.kappa * pc.tau**2 * np.sum(ubar**2))
+    c_u0 = float(np.einsum("ti,ij,tj->", u0, w.R, u0))
+    ub9 = np.hstack([np.zeros((len(ubar), 1)), ubar])
+    c_ubar = float(np.einsum("ti,ij,tj->", ub9, w.R, ub9))
+    out = {
+        "total_cost": float(res.total_cost),
+        "tracking_error": float(res.tracking_error),
+        "tracking": tracking, "control": control, "pose": pose,
+        "control_tracking_only": c_u0, "control_pose_only": c_ubar,
+        "total_alt": tracking + c_u0 + pose,
+        "pose_check_abs": abs(pose - pose_check),
+        "pose_changes": int(np.sum(np.any(np.abs(ubar) > 0, axis=1))),
+        "saturated": int(res.saturated), "exceeded": int(res.exceeded),
+        "plan_mean_ms": float(np.mean(res.timings) * 1e3),
+        "wall_s": wall,
+    }
+    if traces is None:
+        traces = keeps_costs(spec)
+    if traces:
+        out["cost_steps"] = _r(res.cost, 5)
+        if keeps_paths(spec):
+            out["ee_xyz"] = [_r(res.ee[:, i], 5) for i in range(3)]
+            out["r_xyz"] = [_r(res.r[:, i], 5) for i in range(3)]
+    return out
+
+
+# ---------------------------------------------------------------------------- services
+def _free_base_port() -> int:
+    rng = np.random.default_rng()
+    for _ in range(500):
+        base = int(rng.integers(20000, 60000) // 10 * 10)
+        ok = True
+        for off in range(1, 10):
+            with socket.socket() as s:
+                try:
+                    s.bind(("127.0.0.1", base + off))
+                except OSError:
+                    ok = False
+                    break
+        if ok:
+            return base
+    raise RuntimeError("no free loopback port block")
+
+
+def run_services(spec: dict, timeout: float = 0.0) -> dict:
+    """Run ``spec`` through the services: ``darc up`` (sampler, predictor, planner, simulator as
+    processes over Zenoh on loopback, lockstep clock, kinematic plant as in process), one
+    episode. Returns the simulator's totals (no per-term split: the episode report carries only
+    C_total and the tracking error). Must run on a process's main thread (signal handlers)."""
+    from services.launcher import run, up_namespace
+
+    check_spec(spec)
+    steps = int(spec["steps"])
+    a = up_namespace(scenario=spec["scenario"], method=spec["method"], steps=steps, seed=int(spec["seed"]),
+                     eta=float(spec["eta"]), horizon=int(spec["H"]), q=float(spec["q"]), backend=spec["predictor"],
+                     generator=spec["generator"], drift=spec["drift"], clock="lockstep", plant="kinematic",
+                     base_port=_free_base_port(), json=True, timeout=timeout or (120.0 + steps * 0.5))
+    buf = io.StringIO()
+    t0 = time.perf_counter()
+    old = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with contextlib.redirect_stdout(buf):
+            code = run(a)
+    finally:  # the launcher installs its own handlers; give the caller's back
+        for sig, h in old.items():
+            signal.signal(sig, h)
+    if code != 0:
+        raise RuntimeError(f"darc up exited {code} for {json.dumps(spec)}")
+    rep = json.loads(buf.getvalue())
+    if rep.get("missed") or rep.get("degraded_steps"):
+        raise RuntimeError(f"services episode missed {rep.get('missed')} / degraded {rep.get('degraded_steps')} steps")
+    return {"total_cost": float(rep["total_cost"]), "tracking_error": float(rep["tracking_error"]),
+            "saturated": int(rep["saturated_steps"]), "wall_s": time.perf_counter() - t0, "pid": os.getpid()}
