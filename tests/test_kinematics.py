@@ -190,3 +190,28 @@ def test_phi_column_of_jacobian_is_z_cross_p(model):
     s, J = model.fk_jacobian(th)
     expected = np.column_stack([-s[:, 1], s[:, 0], np.zeros((len(th), 3)), np.ones(len(th))])
     np.testing.assert_allclose(J[:, :, 0], expected, atol=1e-12)
+
+
+def test_compiled_fk_jacobian_and_dls_equal_pinocchio():
+    """services.common.fastfk.FastDLS walks the Pinocchio model's chain: its FK and Euler-rate
+    Jacobian equal FetchModel's, and its damped least squares equal the Pinocchio reference."""
+    from services.common.fastfk import FastDLS
+    from services.planner.candidates import dls_refine, dls_refine_reference
+
+    model = FetchModel()
+    rng = np.random.default_rng(7)
+    th = model.random_theta(rng, 300)
+    th[:, 3] += 7.0  # continuous joints beyond pi
+    fast = FastDLS(model)
+    s1, J1 = fast.fk_jacobian(th)
+    s2, J2 = model.fk_jacobian(th)
+    np.testing.assert_allclose(s1, s2, atol=1e-12)
+    np.testing.assert_allclose(J1, J2, atol=1e-10)
+    t0 = np.array([0.0, 0.2, -0.18, -0.5, -0.68, -0.24, 0.95, 2.1])
+    c = t0 + rng.normal(0, 0.08, (25, 8))
+    a, ea = dls_refine(model, c, model.fk(t0), iters=4)
+    b, eb = dls_refine_reference(model, c, model.fk(t0), iters=4)
+    np.testing.assert_allclose(a, b, atol=1e-9)
+    np.testing.assert_allclose(ea, eb, atol=1e-9)
+    _, e8 = dls_refine(model, c, model.fk(t0), iters=8)
+    assert np.max(np.abs(e8)) < 1e-9 < np.max(np.abs(ea))  # it converges, and iterations matter

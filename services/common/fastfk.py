@@ -92,3 +92,132 @@ class FastFK:
         out = np.empty((th.shape[0], 6))
         _fk(th, self.Rs, self.ps, self.ax, self.Ree, self.pee, out)
         return out
+
+
+@njit(cache=True, nogil=True)
+def _fk_jac_one(th, Rs, ps, ax, Ree, pee, s, J):  # pragma: no cover - compiled
+    """s (6,) and the Euler-rate Jacobian J (6, 8) of one configuration (geometric Jacobian
+    of the serial chain, then E(rpy)^-1 on the angular rows)."""
+    nj = Rs.shape[0]
+    R = np.eye(3)
+    p = np.zeros(3)
+    axes = np.empty((nj, 3))
+    orig = np.empty((nj, 3))
+    T = np.empty((3, 3))
+    for k in range(nj):
+        for i in range(3):
+            p[i] += R[i, 0] * ps[k, 0] + R[i, 1] * ps[k, 1] + R[i, 2] * ps[k, 2]
+        for i in range(3):
+            for j in range(3):
+                T[i, j] = R[i, 0] * Rs[k, 0, j] + R[i, 1] * Rs[k, 1, j] + R[i, 2] * Rs[k, 2, j]
+        a = ax[k]
+        for i in range(3):
+            axes[k, i] = T[i, a]
+            orig[k, i] = p[i]
+        c, sn = math.cos(th[k]), math.sin(th[k])
+        b, d = (a + 1) % 3, (a + 2) % 3
+        for i in range(3):
+            tb, td = T[i, b], T[i, d]
+            R[i, a] = T[i, a]
+            R[i, b] = c * tb + sn * td
+            R[i, d] = -sn * tb + c * td
+    pe = np.empty(3)
+    for i in range(3):
+        pe[i] = p[i] + R[i, 0] * pee[0] + R[i, 1] * pee[1] + R[i, 2] * pee[2]
+    for i in range(3):
+        for j in range(3):
+            T[i, j] = R[i, 0] * Ree[0, j] + R[i, 1] * Ree[1, j] + R[i, 2] * Ree[2, j]
+    roll = math.atan2(T[2, 1], T[2, 2])
+    pitch = math.atan2(-T[2, 0], math.hypot(T[0, 0], T[1, 0]))
+    yaw = math.atan2(T[1, 0], T[0, 0])
+    s[0], s[1], s[2], s[3], s[4], s[5] = pe[0], pe[1], pe[2], roll, pitch, yaw
+    cp, sp, cy, sy = math.cos(pitch), math.sin(pitch), math.cos(yaw), math.sin(yaw)
+    for k in range(nj):
+        w0, w1, w2 = axes[k, 0], axes[k, 1], axes[k, 2]
+        r0, r1, r2 = pe[0] - orig[k, 0], pe[1] - orig[k, 1], pe[2] - orig[k, 2]
+        J[0, k] = w1 * r2 - w2 * r1
+        J[1, k] = w2 * r0 - w0 * r2
+        J[2, k] = w0 * r1 - w1 * r0
+        t = (cy * w0 + sy * w1) / cp
+        J[3, k] = t
+        J[4, k] = -sy * w0 + cy * w1
+        J[5, k] = w2 + sp * t
+
+
+@njit(cache=True, nogil=True)
+def _wrap(a):  # pragma: no cover - compiled
+    w = a - 2.0 * math.pi * math.floor((a + math.pi) / (2.0 * math.pi))
+    return math.pi if w == -math.pi else w
+
+
+@njit(cache=True, nogil=True)
+def _dls(theta, target, iters, lam2, Rs, ps, ax, Ree, pee, err_out):  # pragma: no cover - compiled
+    N, nj = theta.shape
+    s = np.empty(6)
+    J = np.empty((6, nj))
+    A = np.empty((6, 7))
+    e = np.empty(6)
+    for n in range(N):
+        for it in range(iters + 1):
+            _fk_jac_one(theta[n], Rs, ps, ax, Ree, pee, s, J)
+            for i in range(6):
+                e[i] = target[i] - s[i]
+            for i in range(3, 6):
+                e[i] = _wrap(e[i])
+            if it == iters:
+                break
+            # (J J' + lam2 I) x = e, Gauss-Jordan with partial pivoting; theta += J' x
+            for i in range(6):
+                for j in range(6):
+                    acc = lam2 if i == j else 0.0
+                    for k in range(nj):
+                        acc += J[i, k] * J[j, k]
+                    A[i, j] = acc
+                A[i, 6] = e[i]
+            for col in range(6):
+                piv = col
+                for r in range(col + 1, 6):
+                    if abs(A[r, col]) > abs(A[piv, col]):
+                        piv = r
+                if piv != col:
+                    for j in range(7):
+                        A[col, j], A[piv, j] = A[piv, j], A[col, j]
+                inv = 1.0 / A[col, col]
+                for j in range(col, 7):
+                    A[col, j] *= inv
+                for r in range(6):
+                    if r != col and A[r, col] != 0.0:
+                        f = A[r, col]
+                        for j in range(col, 7):
+                            A[r, j] -= f * A[col, j]
+            for k in range(nj):
+                acc = 0.0
+                for i in range(6):
+                    acc += J[i, k] * A[i, 6]
+                theta[n, k] += acc
+        for i in range(6):
+            err_out[n, i] = -e[i]
+
+
+class FastDLS:
+    """Compiled damped least squares onto a pose, same contract as
+    :func:`services.planner.candidates.dls_refine` (equal to it to 1e-9, tested)."""
+
+    def __init__(self, model: FetchModel):
+        self.chain = chain(model)
+        self(np.zeros((1, NTHETA)), np.zeros(6), iters=1)  # compile / load the cache now
+
+    def __call__(self, theta: np.ndarray, s_target: np.ndarray, iters: int = 4, damping: float = 1e-3):
+        th = np.array(theta, dtype=np.float64, order="C")
+        err = np.empty((th.shape[0], 6))
+        _dls(th, np.ascontiguousarray(s_target, dtype=np.float64), int(iters), float(damping) ** 2, *self.chain, err)
+        return th, err
+
+    def fk_jacobian(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(s (N, 6), J (N, 6, 8)) — for tests against Pinocchio."""
+        th = np.ascontiguousarray(np.atleast_2d(theta), dtype=np.float64)
+        s = np.empty((len(th), 6))
+        J = np.empty((len(th), 6, NTHETA))
+        for n in range(len(th)):
+            _fk_jac_one(th[n], *self.chain, s[n], J[n])
+        return s, J
