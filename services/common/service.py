@@ -130,7 +130,7 @@ class Service:
         """
         q: queue.Queue = queue.Queue(maxsize=maxsize)
 
-        def dispatch(payload: bytes) -> None:
+        def dispatch(payload: bytes, t_recv: float | None = None) -> None:
             try:
                 msg = codec.decode(payload, kind)
             except ProtoError as exc:
@@ -140,6 +140,8 @@ class Service:
                 self.reject("kind", f"{key}: an error message is not a {kind}")
                 return
             self.count_in()
+            if t_recv is not None:
+                msg["_t_recv"] = t_recv  # monotonic arrival time (not part of the message)
             try:
                 handler(msg)
             except Exception as exc:
@@ -152,17 +154,17 @@ class Service:
                 dispatch(payload)
                 return
             try:
-                q.put_nowait(payload)
+                q.put_nowait((payload, time.monotonic()))
             except queue.Full:
                 self.reject("overflow", f"{key}: queue of {maxsize} full, sample dropped")
 
         def worker() -> None:
             while not self._stop.is_set():
                 try:
-                    payload = q.get(timeout=0.1)
+                    payload, t_recv = q.get(timeout=0.1)
                 except queue.Empty:
                     continue
-                dispatch(payload)
+                dispatch(payload, t_recv)
 
         if not inline:
             self._start(worker, f"{self.name}-sub-{kind}")

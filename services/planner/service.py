@@ -171,6 +171,7 @@ def serve(cfg: PlannerServiceConfig, transport: TransportConfig, ready: threadin
         pool = PlanPool(cfg.pool, cfg.workers, pc, generator=gen)
 
         prefetch = ThreadPoolExecutor(max_workers=1, thread_name_prefix="planner-candidates")
+        last_put: list[float] = []  # duration of the previous command's encode + put (ms)
 
         def on_state(msg: dict) -> None:
             k = msg["step"]
@@ -203,12 +204,18 @@ def serve(cfg: PlannerServiceConfig, transport: TransportConfig, ready: threadin
                 svc.degraded_reason = ""
             timings = {k2: v * 1e3 for k2, v in res.timings.items()}
             timings["wait_forecast"] = (t1 - t0) * 1e3
+            if "_t_recv" in msg:
+                timings["queue"] = (time.monotonic() - msg["_t_recv"]) * 1e3 - (time.perf_counter() - t0) * 1e3
             cmd = {"step": k, "t": msg["t"], "u": res.u, "theta_bar": res.theta_bar,
                    "J_star": float(res.J_star[res.index]), "method": pc.method, "degraded": degraded,
                    "note": "; ".join(notes), "timings": timings}
             if cfg.publish_candidates:
                 cmd["candidates"], cmd["J_candidates"] = res.candidates, res.J_star
+            if last_put:
+                timings["put_prev"] = last_put[0]
+            tp = time.perf_counter()
             put_cmd(cmd)
+            last_put[:] = [(time.perf_counter() - tp) * 1e3]
 
         def on_plan(msg: dict):
             with inputs.cv:
