@@ -63,6 +63,8 @@ def service_args(name: str, a: argparse.Namespace) -> list[str]:
         # long as it takes (a loaded machine must not change the result); realtime keeps the
         # planner's short defaults and degrades instead.
         waits = ["--sampler-timeout", "30", "--forecast-timeout", "30"] if a.clock == "lockstep" else []
+        if a.record or a.spawn:
+            waits.append("--publish-candidates")  # the viewer shows the candidate set
         return common + ["--seed", str(a.seed), "--method", a.method, "-H", str(a.horizon), "--q", str(a.q),
                          "--eta", str(a.eta), "--drift", drift, *waits]
     if name == "predictor":

@@ -64,7 +64,7 @@ class PlannerServiceConfig:
     forecast_timeout: float = 2.0
     pool: str = "thread"
     workers: int = 1
-    publish_candidates: bool = True
+    publish_candidates: bool = False
 
     def planner(self) -> PlannerConfig:
         names = {f.name for f in fields(PlannerConfig)}
@@ -246,6 +246,8 @@ def main(argv=None) -> int:
     p.add_argument("--pool", choices=("thread", "process"))
     p.add_argument("--workers", type=int)
     p.add_argument("--drift", choices=("add", "mean"), help="DESIGN decision 6 ('mean' with the LSTM)")
+    p.add_argument("--publish-candidates", dest="publish_candidates", action="store_true", default=None,
+                   help="put the candidate set and its J* in every command (for viewers: darc up --record)")
     p.add_argument("--sampler-timeout", dest="sampler_timeout", type=float)
     p.add_argument("--forecast-timeout", dest="forecast_timeout", type=float)
     p.add_argument("-v", "--verbose", action="store_true")
@@ -254,7 +256,7 @@ def main(argv=None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s planner %(levelname)s %(message)s")
     over = {k: getattr(args, k) for k in ("robot", "seed", "method", "H", "q_weight", "eta", "solver", "pool", "workers",
-                                          "sampler_timeout", "forecast_timeout", "drift")}
+                                          "sampler_timeout", "forecast_timeout", "drift", "publish_candidates")}
     cfg = from_file_and_args(PlannerServiceConfig, args.config, "planner", over)
     serve(cfg, transport_from_args(args, "planner"))
     return 0

@@ -70,7 +70,7 @@ def serve(cfg: PredictorConfig, transport: TransportConfig) -> None:
             put({"step": msg["step"], "t": msg["t"], "observed": msg["pose"], "poses": fc.poses,
                  "source": fc.source.split()[0], "warm": bool(fc.warm)})
 
-        svc.subscribe(keys.human(cfg.robot), "human_pose", on_human)
+        svc.subscribe(keys.human(cfg.robot), "human_pose", on_human, inline=True)  # fast: no thread hop
         svc.run()
 
 
