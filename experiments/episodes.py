@@ -19,7 +19,6 @@ import io
 import json
 import os
 import signal
-import socket
 import time
 
 import numpy as np
@@ -164,36 +163,19 @@ def run_local(spec: dict, traces: bool | None = None) -> dict:
 
 
 # ---------------------------------------------------------------------------- services
-def _free_base_port() -> int:
-    rng = np.random.default_rng()
-    for _ in range(500):
-        base = int(rng.integers(20000, 60000) // 10 * 10)
-        ok = True
-        for off in range(1, 10):
-            with socket.socket() as s:
-                try:
-                    s.bind(("127.0.0.1", base + off))
-                except OSError:
-                    ok = False
-                    break
-        if ok:
-            return base
-    raise RuntimeError("no free loopback port block")
-
-
 def run_services(spec: dict, timeout: float = 0.0) -> dict:
     """Run ``spec`` through the services: ``darc up`` (sampler, predictor, planner, simulator as
     processes over Zenoh on loopback, lockstep clock, kinematic plant as in process), one
     episode. Returns the simulator's totals (no per-term split: the episode report carries only
     C_total and the tracking error). Must run on a process's main thread (signal handlers)."""
-    from services.launcher import run, up_namespace
+    from services.launcher import free_base_port, run, up_namespace
 
     check_spec(spec)
     steps = int(spec["steps"])
     a = up_namespace(scenario=spec["scenario"], method=spec["method"], steps=steps, seed=int(spec["seed"]),
                      eta=float(spec["eta"]), horizon=int(spec["H"]), q=float(spec["q"]), backend=spec["predictor"],
                      generator=spec["generator"], drift=spec["drift"], clock="lockstep", plant="kinematic",
-                     base_port=_free_base_port(), json=True, timeout=timeout or (120.0 + steps * 0.5))
+                     base_port=free_base_port(), json=True, timeout=timeout or (120.0 + steps * 0.5))
     buf = io.StringIO()
     t0 = time.perf_counter()
     old = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}

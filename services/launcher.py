@@ -30,6 +30,29 @@ ORDER = ("sampler", "predictor", "planner", "simulator")
 OFFSET = {"simulator": 1, "predictor": 2, "sampler": 3, "planner": 4, "bridge": 5, "launcher": 9}
 
 
+def free_base_port() -> int:
+    """A base port whose block base+1..base+9 (every offset of the mesh) is free on loopback,
+    for running several meshes side by side (tests, experiment episodes over the services)."""
+    import socket
+
+    import numpy as np
+
+    rng = np.random.default_rng()
+    for _ in range(500):
+        base = int(rng.integers(20000, 60000) // 10 * 10)
+        ok = True
+        for off in range(1, 10):
+            with socket.socket() as s:
+                try:
+                    s.bind(("127.0.0.1", base + off))
+                except OSError:
+                    ok = False
+                    break
+        if ok:
+            return base
+    raise RuntimeError("no free loopback port block")
+
+
 def endpoints(base_port: int, name: str, names=ORDER) -> list[str]:
     """--listen / --connect flags of service ``name`` in the embedded mesh."""
     args = ["--listen", loopback(base_port + OFFSET[name])]

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -17,28 +16,11 @@ import pytest
 from services.client import PlanError, PlannerClient
 from services.common.robot import FetchModel
 from services.common.transport import TransportConfig, loopback
-from services.launcher import OFFSET, endpoints
+from services.launcher import OFFSET, endpoints, free_base_port
 from services.planner.core import Planner, PlannerConfig
 from services.simulator.episode import THETA_GIVEN, EpisodeConfig, run_episode
 
 PY = sys.executable
-
-
-def free_base_port() -> int:
-    """A base port whose block base+1..base+9 is free on loopback."""
-    for _ in range(200):
-        base = int(np.random.default_rng().integers(20000, 60000) // 10 * 10)
-        ok = True
-        for off in range(1, 10):
-            with socket.socket() as s:
-                try:
-                    s.bind(("127.0.0.1", base + off))
-                except OSError:
-                    ok = False
-                    break
-        if ok:
-            return base
-    raise RuntimeError("no free port block")
 
 
 def start(name: str, base: int, *extra: str, names=("sampler", "predictor", "planner", "simulator")) -> subprocess.Popen:

@@ -478,10 +478,3 @@ def evaluate_compiled(B, d, e0, weights: CostWeights, dist: Disturbance, cH=0.0,
 
 
 EVALUATORS = {"compiled": evaluate_compiled, "numpy": evaluate_numpy}
-
-
-def warm_up() -> None:
-    """Compile (or load from cache) the numba kernel so the first plan is not slow."""
-    w = CostWeights.paper()
-    B = np.tile(np.eye(NPOSE, NU) * 0.1, (1, 1, 1))
-    evaluate_compiled(B, np.zeros((1, NPOSE)), np.zeros(NPOSE), w, Disturbance.none())
