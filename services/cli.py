@@ -65,7 +65,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
         res = bench_plan_load(clients=args.clients, rate=args.rate if args.rate != 100.0 else 1000.0,
                               seconds=args.seconds if args.seconds != 60.0 else 30.0, base_port=args.base_port,
-                              workers=args.workers)
+                              workers=args.workers, pool=args.pool)
         print(json.dumps(res) if args.json else json.dumps(res, indent=1))
         return 0 if res["mismatched"] == 0 and res["lost"] == 0 and res["errors"] == 0 else 1
     if args.target == "pool":
@@ -172,6 +172,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("target", choices=("planner", "loop", "pool", "predictor", "sampler", "plan-load"))
     b.add_argument("--clients", type=int, default=4, help="plan-load: concurrent clients")
     b.add_argument("--workers", type=int, default=1, help="plan-load: planner queryable workers")
+    b.add_argument("--pool", choices=("thread", "process"), default="thread", help="plan-load: planner pool kind")
     b.add_argument("--rate", type=float, default=100.0, help="loop: realtime rate (Hz); plan-load: total queries/s (default 1000)")
     b.add_argument("--seconds", type=float, default=60.0, help="loop: duration (plan-load default 30)")
     b.add_argument("--method", default="PO-HU", help="loop: planner method")

@@ -206,3 +206,33 @@ def test_qp_solver_respects_velocity_limits_in_the_loop(model):
     assert np.allclose(a.u_seq, b.u_seq, atol=1e-6)
     res = run_episode(EpisodeConfig(steps=30, planner=PlannerConfig(method="NPO-HU", solver="qp")), model)
     assert res.exceeded == 0 and res.tracking_error < 0.05
+
+
+def test_plan_pool_thread_and_process_agree_after_warm_up(model):
+    """A warmed-up process pool has every worker started, and plans a request exactly as the
+    thread pool (and as the Planner called directly) does."""
+    from services.planner.pool import PlanPool
+    from services.simulator.episode import THETA_GIVEN
+
+    cfg = PlannerConfig()
+    theta0 = np.array(THETA_GIVEN)
+    rng = np.random.default_rng(5)
+    req = {"id": "r1", "theta0": theta0, "base": np.array([0.1, -0.2, 0.0]),
+           "reference": model.fk(theta0) + rng.normal(0, 0.01, (cfg.H + 1, 6)),
+           "candidates": theta0 + rng.normal(0, 0.02, (7, 8))}
+    threads = PlanPool("thread", 1, cfg, generator=None)
+    procs = PlanPool("process", 2, cfg, generator=None)
+    try:
+        threads.warm_up()
+        procs.warm_up()
+        assert len(procs._ex._processes) == 2
+        a, b = threads.plan(req, None), procs.plan(req, None)
+    finally:
+        threads.close()
+        procs.close()
+    direct = Planner(cfg, model=model).plan(theta0, req["base"][:2], req["reference"], candidates=req["candidates"])
+    assert a["id"] == b["id"] == "r1"
+    assert a["index"] == b["index"] == direct.index
+    np.testing.assert_allclose(a["J_star"], direct.J_star, rtol=1e-12)
+    np.testing.assert_allclose(b["J_star"], direct.J_star, rtol=1e-12)
+    np.testing.assert_allclose(b["u"], a["u"], rtol=1e-12)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import threading
+import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 
@@ -120,6 +121,21 @@ def plan_reply(base: PlannerConfig, req: dict, forecast: dict | None, generator,
     return submit(evaluate_request, cfg, req, window, cand).result()
 
 
+def warm_request(cfg: PlannerConfig, hold: float = 0.0) -> None:
+    """Evaluate one synthetic request on ``cfg`` (loads the compiled kernels and the cached
+    Planner of this thread). ``hold`` keeps the worker busy that long so that a process pool
+    given ``size`` of these at once starts all its processes."""
+    from services.simulator.episode import THETA_GIVEN
+
+    theta0 = np.array(THETA_GIVEN)
+    s0 = FetchModel().fk(theta0)
+    req = {"theta0": theta0, "base": np.zeros(3)}
+    cand = theta0[None] + np.linspace(-0.01, 0.01, 3)[:, None]
+    evaluate_request(cfg, req, np.repeat(s0[None], cfg.H + 1, axis=0), cand)
+    if hold:
+        time.sleep(hold)
+
+
 class PlanPool:
     """Worker pool for plan requests: ``kind`` 'thread' (``size`` threads; Pinocchio holds the
     GIL, the numba kernels release it) or 'process' (``size`` processes). A request's candidate
@@ -134,6 +150,20 @@ class PlanPool:
         self.kind, self.size, self.base, self.generator = kind, size, base, generator
         self._ex = ProcessPoolExecutor(max_workers=size) if kind == "process" else None
         self._slots = threading.Semaphore(size)
+
+    def warm_up(self) -> float:
+        """Plan one synthetic request in this process (thread kind) or in every worker process
+        (process kind) so the first real request does not pay for loading the compiled kernels
+        (~1.2 s measured: at 1000 queries/s that backlog alone overflowed the query queue).
+        Returns the seconds it took."""
+        t0 = time.perf_counter()
+        if self._ex is None:
+            warm_request(self.base)
+        else:
+            barrier = [self._ex.submit(warm_request, self.base, 0.2) for _ in range(self.size)]
+            for f in barrier:
+                f.result()
+        return time.perf_counter() - t0
 
     def plan(self, req: dict, forecast: dict | None) -> dict:
         """Thread kind: evaluated in the calling thread, at most ``size`` at a time (the

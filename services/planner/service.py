@@ -226,6 +226,7 @@ def serve(cfg: PlannerServiceConfig, transport: TransportConfig, ready: threadin
         svc.subscribe(keys.human(cfg.robot), "human_pose", inputs.on_human, inline=True)
         svc.subscribe(keys.state(cfg.robot), "robot_state", on_state)
         svc.queryable(keys.plan(cfg.robot), "plan_request", on_plan, workers=max(1, cfg.workers))
+        log.info("plan pool warmed up in %.2f s", pool.warm_up())
         if ready is not None:
             ready.set()
         svc.run()
