@@ -236,3 +236,58 @@ def test_plan_pool_thread_and_process_agree_after_warm_up(model):
     np.testing.assert_allclose(a["J_star"], direct.J_star, rtol=1e-12)
     np.testing.assert_allclose(b["J_star"], direct.J_star, rtol=1e-12)
     np.testing.assert_allclose(b["u"], a["u"], rtol=1e-12)
+
+
+def test_speculative_candidates_match_the_plant_and_a_fresh_draw(model):
+    """CandidatePrefetch predicts step k+1's configuration with FetchModel.integrate, the
+    function the plant steps with: while the plant follows the commands every speculative draw
+    is used (bit-for-bit the same theta0, a saturated command included) and equals a draw
+    made at state time; a state off the prediction is drawn afresh (a miss)."""
+    from services.planner.prefetch import CandidatePrefetch
+    from services.simulator.plant import KinematicPlant
+
+    cfg = PlannerConfig()
+    gen = NullSpaceGenerator(model)
+    planner = Planner(cfg, model=model, generator=gen, seed=3)
+    pre = CandidatePrefetch(planner, model, cfg.dt)
+    plant = KinematicPlant(model, dt=cfg.dt)
+    st = plant.reset(np.zeros(3), np.array(THETA_GIVEN)[1:])
+    rng = np.random.default_rng(0)
+    try:
+        for k in range(12):
+            fut = pre.for_state(k, st.theta)
+            got = fut.result()
+            fresh = planner.candidate_set(st.theta, k)
+            np.testing.assert_array_equal(got.theta, fresh.theta)
+            u = rng.normal(0, 0.3, 9)
+            if k == 7:
+                u[3] = 50.0  # far beyond the joint's velocity limit: saturated in plant and prediction alike
+            pre.after_command(k, st.theta, u)
+            st = plant.apply(u)
+        assert pre.stats() == {"hits": 11, "misses": 0}
+        pre.after_command(12, st.theta, np.zeros(9))
+        moved = st.theta + np.r_[0.0, 1e-9, np.zeros(6)]  # not where the prediction said
+        fut = pre.for_state(13, moved)
+        np.testing.assert_array_equal(fut.result().theta, planner.candidate_set(moved, 13).theta)
+        assert pre.stats() == {"hits": 11, "misses": 1}
+    finally:
+        pre.close()
+
+
+def test_speculation_skips_steps_without_pose_optimisation(model):
+    """pPO-HU draws every 5th step only; NPO never: no speculative draw is started for the others."""
+    from services.planner.prefetch import CandidatePrefetch
+
+    for method, drawn in (("pPO-HU", [0, 5, 10]), ("NPO-HU", [])):
+        planner = Planner(PlannerConfig(method=method), model=model, generator=NullSpaceGenerator(model), seed=0)
+        pre = CandidatePrefetch(planner, model, 0.1)
+        theta = np.array(THETA_GIVEN)
+        try:
+            got = [k for k in range(12) if pre.for_state(k, theta) is not None]
+            for k in range(12):
+                pre.after_command(k, theta, np.zeros(9))
+                assert (pre._spec is not None) == (k + 1 in drawn), (method, k)
+                pre._spec = None
+        finally:
+            pre.close()
+        assert got == drawn

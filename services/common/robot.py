@@ -273,6 +273,20 @@ class FetchModel:
         th[..., b] = np.clip(th[..., b], self.limits.lower[b], self.limits.upper[b])
         return th
 
+    def integrate(self, theta: np.ndarray, u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """One step of the joint part of eq. (2) under the robot's limits.
+
+        theta : (8,) [phi, q2..q8]; u : (9,) [v, phi_dot, q2_dot..q8_dot]; dt : s.
+        Returns (theta_next (8,), u_applied (9,)): u saturated element-wise to ``u_max``, then
+        phi += dt phi_dot and the arm integrated and clipped to its position limits. The plant
+        steps with this function and the planner predicts the next configuration with it, so
+        the two agree to the bit when the plant follows the command.
+        """
+        umax = self.limits.u_max
+        uc = np.clip(u, -umax, umax)
+        th = np.concatenate([[theta[0] + dt * uc[1]], theta[1:] + dt * uc[2:]])
+        return self.clip_theta(th), uc
+
     def within_limits(self, theta: np.ndarray, tol: float = 0.0) -> np.ndarray:
         """Boolean (N,) : bounded joints within their limits (continuous joints always pass)."""
         th = np.atleast_2d(theta)

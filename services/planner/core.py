@@ -261,14 +261,18 @@ class Planner:
             J_star = self._evaluate(B, d, e0, self.weights, self.dist, cH)
         return Evaluation(J_star, int(np.argmin(J_star)), B, e0, d, cH)
 
-    def wants_candidates(self) -> bool:
-        """Whether this step (``self.step``) evaluates a candidate set from the generator."""
-        return self.method.pose_optimisation and self.step % self.method.period == 0
+    def wants_candidates(self, step: int | None = None) -> bool:
+        """Whether step ``step`` (default ``self.step``) evaluates a candidate set from the generator."""
+        step = self.step if step is None else step
+        return self.method.pose_optimisation and step % self.method.period == 0
 
-    def candidate_set(self, theta0: np.ndarray):
-        """This step's candidate draw (the generator seeded by :func:`candidate_seed`); a service
-        can fetch it ahead of the forecast and pass it to :meth:`plan` as ``pregenerated``."""
-        return self.generator.generate(theta0, self.method.n_candidates, candidate_seed(self.seed, self.step))
+    def candidate_set(self, theta0: np.ndarray, step: int | None = None):
+        """Step ``step``'s (default ``self.step``) candidate draw: the generator seeded by
+        :func:`candidate_seed`, a function of (theta0, seed, step) alone. A service can fetch it
+        ahead of the forecast, or ahead of the state for a predicted theta0, and pass it to
+        :meth:`plan` as ``pregenerated``."""
+        step = self.step if step is None else step
+        return self.generator.generate(theta0, self.method.n_candidates, candidate_seed(self.seed, step))
 
     def plan(self, theta0: np.ndarray, base_xy: np.ndarray, r_window: np.ndarray,
              candidates: np.ndarray | None = None, pregenerated=None) -> PlanResult:

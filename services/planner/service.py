@@ -15,10 +15,10 @@ observed human poses at constant velocity; either marks the command and health '
 from __future__ import annotations
 
 import argparse
+import itertools
 import logging
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -31,6 +31,8 @@ from services.common.transport import TransportConfig, add_transport_args, trans
 from services.planner.candidates import CandidateSet
 from services.planner.core import Planner, PlannerConfig
 from services.planner.pool import PlanPool, plan_reply, planner_config_for
+from services.planner.prefetch import CandidatePrefetch
+from services.simulator.episode import THETA_GIVEN
 
 log = logging.getLogger(__name__)
 
@@ -41,7 +43,9 @@ class PlannerServiceConfig:
     :class:`~services.planner.core.PlannerConfig`. sampler_timeout, forecast_timeout : seconds
     to wait for a sampler reply and for the forecast of the current step. pool, workers : the
     plan queryable's worker pool ('thread' or 'process', size) — see ``darc bench pool``.
-    publish_candidates : put the candidate set and its J* in every command (for viewers)."""
+    publish_candidates : put the candidate set and its J* in every command (for viewers).
+    speculate : draw step k+1's candidates right after step k's command, for the configuration
+    the plant reaches if it follows it (used only on an exact match; see planner/prefetch.py)."""
 
     robot: str = "fetch"
     seed: int = 0
@@ -65,6 +69,7 @@ class PlannerServiceConfig:
     pool: str = "thread"
     workers: int = 1
     publish_candidates: bool = False
+    speculate: bool = True
 
     def planner(self) -> PlannerConfig:
         names = {f.name for f in fields(PlannerConfig)}
@@ -83,16 +88,16 @@ class RemoteGenerator:
         self.svc, self.robot, self.timeout = svc, robot, timeout
         self.alive = alive
         self.available = True
-        self._n = 0
+        self._ids = itertools.count(1)  # request ids (two draw threads may ask at once)
 
     def generate(self, theta0: np.ndarray, K: int, rng) -> CandidateSet:
         seed = int(rng) if isinstance(rng, (int, np.integer)) else int(np.random.default_rng(rng).integers(2**31))
-        self._n += 1
+        n = next(self._ids)
         try:
             if self.alive is not None and not self.alive.is_set():
                 raise QueryFailed("no sampler on the network (liveliness token absent)")
             rep = self.svc.query(keys.candidates(self.robot),
-                                 {"id": f"{self.svc.name}-{self._n}", "theta0": theta0, "k": int(K), "seed": seed},
+                                 {"id": f"{self.svc.name}-{n}", "theta0": theta0, "k": int(K), "seed": seed},
                                  "candidate_request", "candidate_reply", timeout=self.timeout)
         except QueryFailed as exc:
             if self.available:
@@ -170,7 +175,7 @@ def serve(cfg: PlannerServiceConfig, transport: TransportConfig, ready: threadin
         put_cmd = svc.publisher(keys.command(cfg.robot), "command")
         pool = PlanPool(cfg.pool, cfg.workers, pc, generator=gen)
 
-        prefetch = ThreadPoolExecutor(max_workers=1, thread_name_prefix="planner-candidates")
+        prefetch = CandidatePrefetch(planner, model, cfg.dt, speculate=cfg.speculate)
         last_put: list[float] = []  # duration of the previous command's encode + put (ms)
 
         def on_state(msg: dict) -> None:
@@ -178,8 +183,9 @@ def serve(cfg: PlannerServiceConfig, transport: TransportConfig, ready: threadin
             t0 = time.perf_counter()
             theta0 = np.concatenate([[msg["base"][2]], msg["arm"]])
             planner.step = k
-            # the candidates depend on theta0 only: ask the sampler while the forecast is on its way
-            fut = prefetch.submit(planner.candidate_set, theta0) if planner.wants_candidates() else None
+            # the candidates depend on theta0 only: drawn since the last command (speculation) or
+            # now, while the forecast is on its way
+            fut = prefetch.for_state(k, theta0)
             fc = inputs.wait_forecast(k, cfg.forecast_timeout, lambda: svc.stopping, predictor_alive)
             notes = []
             if fc is not None:
@@ -195,7 +201,9 @@ def serve(cfg: PlannerServiceConfig, transport: TransportConfig, ready: threadin
                 notes.append("predictor unavailable: constant-velocity extrapolation")
                 svc.degraded_reason = "predictor"
             t1 = time.perf_counter()
-            res = planner.plan(theta0, msg["base"][:2], win, pregenerated=fut.result() if fut is not None else None)
+            cs = fut.result() if fut is not None else None
+            t2 = time.perf_counter()
+            res = planner.plan(theta0, msg["base"][:2], win, pregenerated=cs)
             sampler_down = res.fallback and not gen.available
             if sampler_down:
                 notes.append(res.note)
@@ -204,6 +212,7 @@ def serve(cfg: PlannerServiceConfig, transport: TransportConfig, ready: threadin
                 svc.degraded_reason = ""
             timings = {k2: v * 1e3 for k2, v in res.timings.items()}
             timings["wait_forecast"] = (t1 - t0) * 1e3
+            timings["wait_candidates"] = (t2 - t1) * 1e3
             if "_t_recv" in msg:
                 timings["queue"] = (time.monotonic() - msg["_t_recv"]) * 1e3 - (time.perf_counter() - t0) * 1e3
             cmd = {"step": k, "t": msg["t"], "u": res.u, "theta_bar": res.theta_bar,
@@ -216,6 +225,7 @@ def serve(cfg: PlannerServiceConfig, transport: TransportConfig, ready: threadin
             tp = time.perf_counter()
             put_cmd(cmd)
             last_put[:] = [(time.perf_counter() - tp) * 1e3]
+            prefetch.after_command(k, theta0, res.u)
 
         def on_plan(msg: dict):
             with inputs.cv:
@@ -227,11 +237,14 @@ def serve(cfg: PlannerServiceConfig, transport: TransportConfig, ready: threadin
         svc.subscribe(keys.state(cfg.robot), "robot_state", on_state)
         svc.queryable(keys.plan(cfg.robot), "plan_request", on_plan, workers=max(1, cfg.workers))
         log.info("plan pool warmed up in %.2f s", pool.warm_up())
+        theta_w = np.array(THETA_GIVEN)  # the control path's Planner too (plan() with explicit candidates keeps no state)
+        planner.plan(theta_w, np.zeros(2), np.repeat(model.fk(theta_w)[None], pc.H + 1, axis=0), candidates=theta_w[None])
         if ready is not None:
             ready.set()
         svc.run()
         pool.close()
-        prefetch.shutdown(cancel_futures=True)
+        prefetch.close()
+        log.info("candidate speculation: %s", prefetch.stats())
 
 
 def main(argv=None) -> int:
@@ -249,6 +262,8 @@ def main(argv=None) -> int:
     p.add_argument("--drift", choices=("add", "mean"), help="DESIGN decision 6 ('mean' with the LSTM)")
     p.add_argument("--publish-candidates", dest="publish_candidates", action="store_true", default=None,
                    help="put the candidate set and its J* in every command (for viewers: darc up --record)")
+    p.add_argument("--no-speculate", dest="speculate", action="store_false", default=None,
+                   help="draw candidates only when the state arrives (no speculative draw for the next step)")
     p.add_argument("--sampler-timeout", dest="sampler_timeout", type=float)
     p.add_argument("--forecast-timeout", dest="forecast_timeout", type=float)
     p.add_argument("-v", "--verbose", action="store_true")
@@ -257,7 +272,7 @@ def main(argv=None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s planner %(levelname)s %(message)s")
     over = {k: getattr(args, k) for k in ("robot", "seed", "method", "H", "q_weight", "eta", "solver", "pool", "workers",
-                                          "sampler_timeout", "forecast_timeout", "drift", "publish_candidates")}
+                                          "sampler_timeout", "forecast_timeout", "drift", "publish_candidates", "speculate")}
     cfg = from_file_and_args(PlannerServiceConfig, args.config, "planner", over)
     serve(cfg, transport_from_args(args, "planner"))
     return 0

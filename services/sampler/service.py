@@ -12,12 +12,15 @@ import logging
 import time
 from dataclasses import dataclass
 
+import numpy as np
+
 from proto import keys
 from services.common.config import from_file_and_args
 from services.common.robot import FetchModel
 from services.common.service import Service
 from services.common.transport import TransportConfig, add_transport_args, transport_from_args
 from services.planner.candidates import GENERATORS, make_generator
+from services.simulator.episode import THETA_GIVEN
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +53,9 @@ def serve(cfg: SamplerConfig, transport: TransportConfig) -> None:
             return "candidate_reply", out
 
         svc.queryable(keys.candidates(cfg.robot), "candidate_request", on_request, workers=cfg.workers)
+        t0 = time.perf_counter()
+        gen.generate(np.array(THETA_GIVEN), cfg.k, 0)  # load the compiled kernels before declaring ready
+        log.info("generator %s warmed up in %.2f s", cfg.generator, time.perf_counter() - t0)
         svc.run()
 
 

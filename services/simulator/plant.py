@@ -67,14 +67,10 @@ class KinematicPlant:
 
     def apply(self, u: np.ndarray) -> RobotState:
         u = check_array("u", u, (NU,))
-        umax = self.model.limits.u_max
-        uc = np.clip(u, -umax, umax)
+        th, uc = self.model.integrate(self.theta, u, self.dt)
         self._saturated = bool(np.any(uc != u))
         self.saturations += int(self._saturated)
-        v, w = uc[0], uc[1]
         x, y, phi = self._base
-        self._base = np.array([x + self.dt * v * np.cos(phi), y + self.dt * v * np.sin(phi), phi + self.dt * w])
-        th = np.concatenate([[0.0], self._arm + self.dt * uc[2:]])
-        th = self.model.clip_theta(th)
+        self._base = np.array([x + self.dt * uc[0] * np.cos(phi), y + self.dt * uc[0] * np.sin(phi), th[0]])
         self._arm = th[1:]
         return self.state()

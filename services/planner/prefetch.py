@@ -1,0 +1,67 @@
+"""Candidate draws off the control path (no Zenoh here).
+
+A step's candidate set is a function of (theta0, episode seed, step) alone
+(:meth:`~services.planner.core.Planner.candidate_set`). Once the command of step k is out, the
+configuration of step k+1 is known in advance whenever the plant follows the command: it is
+:meth:`~services.common.robot.FetchModel.integrate` of theta0(k) and u(k), the function the
+plant itself steps with. :class:`CandidatePrefetch` starts that draw right after the command
+and, when state k+1 arrives, uses it only if the state's theta0 equals the predicted one
+exactly; otherwise (saturation, a missed command, a real robot) it draws for the actual
+theta0. Either way the plan of step k uses the set that a draw at state time would give, so
+seeded runs stay bit-for-bit reproducible; speculation only moves the sampler's work into the
+idle part of the control period.
+"""
+
+from __future__ import annotations
+
+import threading
+from concurrent.futures import Future, ThreadPoolExecutor
+
+import numpy as np
+
+from services.common.robot import FetchModel
+
+
+class CandidatePrefetch:
+    """planner : a :class:`~services.planner.core.Planner` (its ``wants_candidates`` and
+    ``candidate_set``). model : the robot (for ``integrate``). dt : the plant's step (s).
+    speculate : predict step k+1's configuration after step k's command (off: draw at state
+    time only). workers : draw threads (2: a miss never queues behind a speculative draw)."""
+
+    def __init__(self, planner, model: FetchModel, dt: float, speculate: bool = True, workers: int = 2):
+        self.planner, self.model, self.dt, self.enabled = planner, model, dt, speculate
+        self._ex = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="planner-candidates")
+        self._lock = threading.Lock()
+        self._spec: tuple[int, np.ndarray, Future] | None = None
+        self.hits = 0
+        self.misses = 0
+
+    def for_state(self, k: int, theta0: np.ndarray) -> Future | None:
+        """The future of step k's candidate set for ``theta0`` (8,), or None when step k plans
+        without a candidate draw (NPO methods, pPO off-steps)."""
+        with self._lock:
+            spec, self._spec = self._spec, None
+        if not self.planner.wants_candidates(k):
+            return None
+        if spec is not None and spec[0] == k and np.array_equal(spec[1], theta0):
+            self.hits += 1
+            return spec[2]
+        if spec is not None:
+            self.misses += 1
+        return self._ex.submit(self.planner.candidate_set, theta0.copy(), k)
+
+    def after_command(self, k: int, theta0: np.ndarray, u: np.ndarray) -> None:
+        """Step k's command ``u`` (9,) is out: start step k+1's draw for the predicted theta0."""
+        if not self.enabled or not self.planner.wants_candidates(k + 1):
+            return
+        theta_next, _ = self.model.integrate(theta0, u, self.dt)
+        fut = self._ex.submit(self.planner.candidate_set, theta_next, k + 1)
+        with self._lock:
+            self._spec = (k + 1, theta_next, fut)
+
+    def stats(self) -> dict:
+        """{'hits', 'misses'} of speculative draws so far."""
+        return {"hits": self.hits, "misses": self.misses}
+
+    def close(self) -> None:
+        self._ex.shutdown(wait=False, cancel_futures=True)
