@@ -55,7 +55,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from services.launcher import bench_loop
 
         res = bench_loop(rate=args.rate, seconds=args.seconds, method=args.method, base_port=args.base_port,
-                         generator=args.generator)
+                         generator=args.generator, backend=args.backend, speculate=not args.no_speculate)
         print(json.dumps(res) if args.json else
               f"{res['rate_hz']:g} Hz, {res['steps']} steps: missed {res['missed']}, state->command "
               f"p50 {res['p50_ms']:.2f} ms, p99 {res['p99_ms']:.2f} ms")
@@ -177,6 +177,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seconds", type=float, default=60.0, help="loop: duration (plan-load default 30)")
     b.add_argument("--method", default="PO-HU", help="loop: planner method")
     b.add_argument("--generator", default="cvae", help="loop: sampler generator")
+    b.add_argument("--backend", default="nominal", help="loop: predictor backend (nominal, lstm, ...)")
+    b.add_argument("--no-speculate", action="store_true", help="loop: planner without the speculative candidate draw")
     b.add_argument("--base-port", type=int, default=7450)
     b.add_argument("--json", action="store_true")
     b.add_argument("--repeats", type=int, default=300)

@@ -21,6 +21,8 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
+
 from proto import keys
 from services.common.transport import TransportConfig, loopback
 
@@ -88,6 +90,8 @@ def service_args(name: str, a: argparse.Namespace) -> list[str]:
         waits = ["--sampler-timeout", "30", "--forecast-timeout", "30"] if a.clock == "lockstep" else []
         if a.record or a.spawn:
             waits.append("--publish-candidates")  # the viewer shows the candidate set
+        if a.no_speculate:
+            waits.append("--no-speculate")
         return common + ["--seed", str(a.seed), "--method", a.method, "-H", str(a.horizon), "--q", str(a.q),
                          "--eta", str(a.eta), "--drift", drift, *waits]
     if name == "predictor":
@@ -148,7 +152,7 @@ def up_namespace(**kw) -> argparse.Namespace:
 
 
 def bench_loop(rate: float = 100.0, seconds: float = 60.0, method: str = "PO-HU", base_port: int = 7450,
-               generator: str = "nullspace") -> dict:
+               generator: str = "nullspace", backend: str = "nominal", speculate: bool = True) -> dict:
     """All services as processes, realtime simulator at ``rate``: state published -> command
     received latency and missed steps (``darc bench loop``)."""
     import contextlib
@@ -156,7 +160,7 @@ def bench_loop(rate: float = 100.0, seconds: float = 60.0, method: str = "PO-HU"
 
     steps = int(round(rate * seconds))
     a = up_namespace(clock="realtime", rate=rate, steps=steps, method=method, base_port=base_port, json=True,
-                     generator=generator, timeout=seconds * 3 + 120)
+                     generator=generator, backend=backend, no_speculate=not speculate, timeout=seconds * 3 + 120)
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
         code = run(a)
@@ -165,7 +169,8 @@ def bench_loop(rate: float = 100.0, seconds: float = 60.0, method: str = "PO-HU"
                 "ok": False, "error": f"darc up exited {code}"}
     res = json.loads(buf.getvalue())
     return {"rate_hz": rate, "steps": res["steps"], "missed": res["missed"], "p50_ms": res.get("latency_p50_ms"),
-            "p99_ms": res.get("latency_p99_ms"), "method": method, "generator": generator, "ok": True}
+            "p99_ms": res.get("latency_p99_ms"), "method": method, "generator": generator, "backend": backend,
+            "speculate": speculate, "planner_timings_ms": res.get("planner_timings_ms", {}), "ok": True}
 
 
 def run_bridge(a: argparse.Namespace) -> int:
@@ -214,6 +219,16 @@ def run(a: argparse.Namespace) -> int:
             result.update(msg)
             done.set()
 
+    timings: dict[str, list[float]] = {}
+
+    def on_command(sample) -> None:  # the planner's per-step timings, summarised in the report
+        try:
+            msg = codec.decode(sample.payload.to_bytes(), "command")
+        except Exception:
+            return
+        for name, ms in msg.get("timings", {}).items():
+            timings.setdefault(name, []).append(ms)
+
     stop_requested = threading.Event()
 
     def on_signal(*_):
@@ -224,6 +239,7 @@ def run(a: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     session = zenoh.open(transport.to_zenoh())
     sub = session.declare_subscriber(keys.episode(a.robot), on_episode)
+    sub_cmd = session.declare_subscriber(keys.command(a.robot), on_command)
     t0 = time.monotonic()
     try:
         for name in ORDER:
@@ -247,12 +263,15 @@ def run(a: argparse.Namespace) -> int:
     finally:
         codes = la.stop()
         sub.undeclare()
+        sub_cmd.undeclare()
         session.close()
     if not result:
         return 130 if stop_requested.is_set() else 1
     out = {"scenario": a.scenario, "method": a.method, "seed": a.seed, "eta": a.eta, "H": a.horizon,
            "clock": a.clock, "backend": a.backend, **{k: v for k, v in result.items() if k not in ("v", "kind")},
-           "wall_s": time.monotonic() - t0, "exit_codes": codes}
+           "wall_s": time.monotonic() - t0, "exit_codes": codes,
+           "planner_timings_ms": {n: {"p50": round(float(np.median(v)), 3), "p99": round(float(np.percentile(v, 99)), 3)}
+                                  for n, v in sorted(timings.items())}}
     if a.json:
         print(json.dumps(out))
     else:
@@ -282,6 +301,8 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--generator", default="cvae", help="sampler generator: cvae (refined), cvae-raw or nullspace")
     p.add_argument("--drift", choices=("add", "mean"), default=None,
                    help="DESIGN decision 6; default 'mean' with the LSTM backend, 'add' otherwise")
+    p.add_argument("--no-speculate", action="store_true",
+                   help="planner draws candidates only when a state arrives (no speculative draw for the next step)")
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--rate", type=float, default=0.0, help="realtime rate (Hz); default 1/dt")
     p.add_argument("--plant", choices=("kinematic", "pybullet"), default="pybullet")

@@ -243,3 +243,45 @@ def test_up_with_the_bridge_in_the_simulators_place(tmp_path):
     finally:
         assert stop(p, timeout=30) == 0
     assert (tmp_path / "bridge.log").exists() and not (tmp_path / "simulator.log").exists()
+
+
+def test_queryable_overflow_answers_an_error():
+    """A query that finds the queue full is answered at once with an ``error`` reply (reason
+    ``overflow``) and counted in health; the queries that were queued are all served."""
+    import threading
+
+    import zenoh
+
+    from proto import codec
+    from services.common.service import Service
+
+    base = free_base_port()
+    release = threading.Event()
+
+    def slow(msg):
+        release.wait(10.0)
+        return "candidate_reply", {"id": msg["id"], "theta": np.zeros((1, 8)), "pose_error": np.zeros(1),
+                                   "fallback": True, "note": ""}
+
+    with Service("sampler", "fetch", TransportConfig(listen=(loopback(base),))) as svc:
+        svc.queryable("darc/fetch/test/slow", "candidate_request", slow, workers=1, maxsize=2)
+        with zenoh.open(TransportConfig(connect=(loopback(base),)).to_zenoh()) as s:
+            time.sleep(0.5)
+            req = codec.encode({"v": 1, "kind": "candidate_request", "id": "q", "theta0": np.zeros(8), "k": 1})
+            handlers = []
+            for _ in range(6):  # 1 in the worker, 2 queued, 3 overflow
+                handlers.append(s.get("darc/fetch/test/slow", payload=req, timeout=15.0))
+                time.sleep(0.1)
+            time.sleep(0.3)
+            release.set()
+            ok, overflow = 0, 0
+            for h in handlers:
+                for reply in h:
+                    if reply.ok is not None:
+                        ok += 1
+                    else:
+                        err = codec.decode(reply.err.payload.to_bytes(), "error")
+                        overflow += err["reason"] == "overflow"
+        health = svc.health()
+    assert (ok, overflow) == (3, 3)
+    assert health["rejected_by_reason"] == {"overflow": 3.0}

@@ -171,11 +171,12 @@ class Service:
         self._decls.append(self.session.declare_subscriber(key, on_sample))
 
     def queryable(self, key: str, kind: str, handler: Callable[[dict], tuple[str, dict]],
-                  workers: int = 1) -> None:
+                  workers: int = 1, maxsize: int = 1024) -> None:
         """Answer queries on ``key``: decode the payload as ``kind`` (msgpack, or JSON when the
         query's encoding says so), call ``handler(msg) -> (reply_kind, reply_fields)`` and reply
-        in the same encoding. Any defect gets an ``error`` reply, counted by reason."""
-        q: queue.Queue = queue.Queue(maxsize=1024)
+        in the same encoding. Any defect gets an ``error`` reply, counted by reason; so does a
+        query that finds ``maxsize`` queries already waiting (reason ``overflow``)."""
+        q: queue.Queue = queue.Queue(maxsize=maxsize)
 
         def answer(query: zenoh.Query) -> None:
             as_json = _is_json(query.encoding)
@@ -203,7 +204,11 @@ class Service:
             try:
                 q.put_nowait(query)
             except queue.Full:
-                self.reject("overflow", f"{key}: query queue full")
+                msg = f"{key}: query queue of {q.maxsize} full, query not served (retry later)"
+                self.reject("overflow", msg)
+                as_json = _is_json(query.encoding)
+                self._reply_err(query, codec.encode_json if as_json else codec.encode, ENC_JSON if as_json else ENC_MSGPACK,
+                                msg, "overflow", None)
                 query.drop()
 
         def worker() -> None:
