@@ -24,7 +24,8 @@ NAMES = ("sampler", "predictor", "planner", "simulator")
 class Watch:
     """Commands seen on the network: (step, degraded, note, arrival time)."""
 
-    def __init__(self, base: int):
+    def __init__(self, base: int, logdir=None):
+        self.logdir = logdir  # service logs to show when a wait times out
         self.session = zenoh.open(TransportConfig(connect=tuple(loopback(base + OFFSET[n]) for n in NAMES)).to_zenoh())
         self.lock = threading.Lock()
         self.cmds: list[tuple[int, bool, str, float]] = []
@@ -60,7 +61,13 @@ class Watch:
             if got:
                 return got
             time.sleep(0.05)
-        raise AssertionError(f"timed out waiting for {what}; last commands {self.cmds[-3:]}")
+        logs = ""
+        if self.logdir is not None:
+            from pathlib import Path
+
+            logs = "".join(f"\n--- {f.name} ---\n{f.read_text()[-1500:]}" for f in sorted(Path(self.logdir).glob("*.log")))
+        raise AssertionError(f"timed out waiting for {what}; last commands {self.cmds[-3:]}, "
+                             f"last state {self.step()}{logs}")
 
     def close(self):
         self.session.close()
@@ -81,7 +88,7 @@ def test_kill_and_restart_every_service_mid_episode(tmp_path):
             "simulator": ("--clock", "realtime", "--rate", "20", "--steps", "400", "--plant", "kinematic",
                           "--trace", str(trace))}
     procs = {n: launch(n, base, *args[n], log=tmp_path / f"{n}.log") for n in NAMES}
-    w = Watch(base)
+    w = Watch(base, logdir=tmp_path)
     try:
         w.wait(lambda c: len(c) > 20 and not c[-1][1], 60, "normal commands")
 

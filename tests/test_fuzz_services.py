@@ -29,7 +29,7 @@ def test_fuzz_every_input(tmp_path):
                                                  "--plant", "kinematic")}.get(n, ())), log=tmp_path / f"{n}.log")
              for n in NAMES}
     eps = tuple(loopback(base + OFFSET[n]) for n in NAMES)
-    w = Watch(base)
+    w = Watch(base, logdir=tmp_path)
     client = PlannerClient(transport=TransportConfig(connect=eps), timeout=5.0)
     session = zenoh.open(TransportConfig(connect=eps).to_zenoh())
     rng = np.random.default_rng(1234)

@@ -285,3 +285,45 @@ def test_queryable_overflow_answers_an_error():
         health = svc.health()
     assert (ok, overflow) == (3, 3)
     assert health["rejected_by_reason"] == {"overflow": 3.0}
+
+
+def test_latest_only_subscription_hands_over_the_newest_sample():
+    """With ``latest_only`` a slow handler gets the newest waiting sample, never a stale one;
+    every replaced sample is counted as ``superseded``, and nothing else is lost."""
+    import threading
+
+    import zenoh
+
+    from proto import codec
+    from services.common.service import Service
+
+    base = free_base_port()
+    seen, first = [], threading.Event()
+    release = threading.Event()
+
+    def slow(msg):
+        seen.append(msg["step"])
+        first.set()
+        release.wait(10.0)
+
+    with Service("planner", "fetch", TransportConfig(listen=(loopback(base),))) as svc:
+        svc.subscribe("darc/fetch/test/state", "human_pose", slow, latest_only=True)
+        with zenoh.open(TransportConfig(connect=(loopback(base),)).to_zenoh()) as s:
+            pub = s.declare_publisher("darc/fetch/test/state")
+            time.sleep(0.5)
+
+            def put(k):
+                pub.put(codec.encode({"v": 1, "kind": "human_pose", "step": k, "t": 0.0, "pose": np.zeros(6)}))
+
+            put(0)
+            assert first.wait(5.0)
+            for k in range(1, 11):  # the handler is busy with step 0 meanwhile
+                put(k)
+            pub.put(b"\x93not a map")  # rejected by its own reason, not as superseded
+            time.sleep(0.5)
+            release.set()
+            time.sleep(0.5)
+        health = svc.health()
+    assert seen == [0, 10]
+    assert health["rejected_by_reason"] == {"superseded": 9.0, "decode": 1.0}
+    assert health["msgs_in"] == 11  # all valid; 9 of them replaced while waiting

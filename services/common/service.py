@@ -122,26 +122,35 @@ class Service:
         return put
 
     def subscribe(self, key: str, kind: str, handler: Callable[[dict], None], inline: bool = False,
-                  maxsize: int = 256) -> None:
+                  maxsize: int = 256, latest_only: bool = False) -> None:
         """Decode and validate every sample on ``key`` as ``kind`` and call ``handler(msg)``.
 
         By default samples go through a bounded queue to a worker thread (handlers may block,
         e.g. query another service); ``inline=True`` calls the handler on Zenoh's thread.
+        ``latest_only=True`` keeps one waiting sample: a newer one replaces it, and the replaced
+        one is counted as ``superseded`` (for control inputs, where a stale state is worth
+        nothing once a newer one is in).
         """
-        q: queue.Queue = queue.Queue(maxsize=maxsize)
+        q: queue.Queue = queue.Queue(maxsize=1 if latest_only else maxsize)
+        put_lock = threading.Lock()
 
-        def dispatch(payload: bytes, t_recv: float | None = None) -> None:
+        def decode(payload: bytes, t_recv: float | None) -> dict | None:
             try:
                 msg = codec.decode(payload, kind)
             except ProtoError as exc:
                 self.reject(exc.reason, f"{key}: {exc}")
-                return
+                return None
             if msg["kind"] == "error":
                 self.reject("kind", f"{key}: an error message is not a {kind}")
-                return
+                return None
             self.count_in()
             if t_recv is not None:
                 msg["_t_recv"] = t_recv  # monotonic arrival time (not part of the message)
+            return msg
+
+        def handle(msg: dict | None) -> None:
+            if msg is None:
+                return
             try:
                 handler(msg)
             except Exception as exc:
@@ -151,7 +160,19 @@ class Service:
         def on_sample(sample: zenoh.Sample) -> None:
             payload = sample.payload.to_bytes()
             if inline:
-                dispatch(payload)
+                handle(decode(payload, None))
+                return
+            if latest_only:  # validated here, so a malformed sample is counted by its own reason
+                msg = decode(payload, time.monotonic())
+                if msg is None:
+                    return
+                with put_lock:
+                    try:
+                        q.get_nowait()
+                        self.reject("superseded", f"{key}: a newer sample arrived before this one was handled")
+                    except queue.Empty:
+                        pass
+                    q.put_nowait(msg)
                 return
             try:
                 q.put_nowait((payload, time.monotonic()))
@@ -161,10 +182,10 @@ class Service:
         def worker() -> None:
             while not self._stop.is_set():
                 try:
-                    payload, t_recv = q.get(timeout=0.1)
+                    item = q.get(timeout=0.1)
                 except queue.Empty:
                     continue
-                dispatch(payload, t_recv)
+                handle(item if latest_only else decode(*item))
 
         if not inline:
             self._start(worker, f"{self.name}-sub-{kind}")

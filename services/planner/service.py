@@ -234,7 +234,7 @@ def serve(cfg: PlannerServiceConfig, transport: TransportConfig, ready: threadin
 
         svc.subscribe(keys.forecast(cfg.robot), "forecast", inputs.on_forecast, inline=True)
         svc.subscribe(keys.human(cfg.robot), "human_pose", inputs.on_human, inline=True)
-        svc.subscribe(keys.state(cfg.robot), "robot_state", on_state)
+        svc.subscribe(keys.state(cfg.robot), "robot_state", on_state, latest_only=True)  # plan on the newest state
         svc.queryable(keys.plan(cfg.robot), "plan_request", on_plan, workers=max(1, cfg.workers))
         log.info("plan pool warmed up in %.2f s", pool.warm_up())
         theta_w = np.array(THETA_GIVEN)  # the control path's Planner too (plan() with explicit candidates keeps no state)
