@@ -21,7 +21,7 @@ import queue
 import signal
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from typing import Callable
 
 import zenoh
@@ -127,12 +127,14 @@ class Service:
 
         By default samples go through a bounded queue to a worker thread (handlers may block,
         e.g. query another service); ``inline=True`` calls the handler on Zenoh's thread.
-        ``latest_only=True`` keeps one waiting sample: a newer one replaces it, and the replaced
-        one is counted as ``superseded`` (for control inputs, where a stale state is worth
-        nothing once a newer one is in).
+        ``latest_only=True`` keeps one waiting sample: a newer one replaces it (for control
+        inputs, where a stale state is worth nothing once a newer one is in). The worker handles
+        the newest valid one and then checks the older ones: each is counted as ``superseded`` if
+        valid, under its own reason if not. Zenoh's thread only swaps the waiting sample.
         """
         q: queue.Queue = queue.Queue(maxsize=1 if latest_only else maxsize)
         put_lock = threading.Lock()
+        replaced: deque = deque()  # latest_only: samples replaced before the worker took them
 
         def decode(payload: bytes, t_recv: float | None) -> dict | None:
             try:
@@ -162,17 +164,17 @@ class Service:
             if inline:
                 handle(decode(payload, None))
                 return
-            if latest_only:  # validated here, so a malformed sample is counted by its own reason
-                msg = decode(payload, time.monotonic())
-                if msg is None:
-                    return
+            if latest_only:  # O(1) here: Zenoh's thread only swaps the waiting sample
                 with put_lock:
                     try:
-                        q.get_nowait()
-                        self.reject("superseded", f"{key}: a newer sample arrived before this one was handled")
+                        old = q.get_nowait()
+                        if len(replaced) < maxsize:
+                            replaced.append(old)
+                        else:
+                            self.reject("overflow", f"{key}: {maxsize} replaced samples not yet checked, one dropped")
                     except queue.Empty:
                         pass
-                    q.put_nowait(msg)
+                    q.put_nowait((payload, time.monotonic()))
                 return
             try:
                 q.put_nowait((payload, time.monotonic()))
@@ -185,7 +187,19 @@ class Service:
                     item = q.get(timeout=0.1)
                 except queue.Empty:
                     continue
-                handle(item if latest_only else decode(*item))
+                if not latest_only:
+                    handle(decode(*item))
+                    continue
+                with put_lock:
+                    pending = [*replaced, item]  # oldest first
+                    replaced.clear()
+                msg = None
+                while pending and msg is None:  # the newest valid one
+                    msg = decode(*pending.pop())
+                handle(msg)
+                for old in pending:  # the older ones: counted under their own reason or as superseded
+                    if decode(*old) is not None:
+                        self.reject("superseded", f"{key}: a newer sample arrived before this one was handled")
 
         if not inline:
             self._start(worker, f"{self.name}-sub-{kind}")
