@@ -38,8 +38,8 @@ class PredictorConfig:
     backend: str = "nominal"
     scenario: str = "A"
     steps: int = 500
-    alpha: tuple = (0.0035, 0.0055, 0.0027)
-    dt: float = 0.1
+    alpha: tuple = PlannerConfig.alpha
+    dt: float = PlannerConfig.dt
     horizon: int = 24
     history: int = 32
 

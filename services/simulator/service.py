@@ -46,8 +46,8 @@ class SimulatorConfig:
     scenario: str = "A"
     steps: int = 500
     seed: int = 0
-    eta: float = 0.3
-    dt: float = 0.1
+    eta: float = PlannerConfig.eta
+    dt: float = PlannerConfig.dt
     clock: str = "lockstep"
     rate_hz: float = 0.0
     cmd_timeout: float = 10.0
@@ -58,12 +58,12 @@ class SimulatorConfig:
     rerun: str = ""
     rerun_spawn: bool = False
     start_timeout: float = 60.0
-    q_weight: float = 1500.0
-    r_weight: float = 1.0
-    kappa: float = 1.0
-    alpha: tuple = (0.0035, 0.0055, 0.0027)
-    sigma_std: tuple = (0.011, 0.02, 0.013)
-    sigma_is_std: bool = True
+    q_weight: float = PlannerConfig.q_weight
+    r_weight: float = PlannerConfig.r_weight
+    kappa: float = PlannerConfig.kappa
+    alpha: tuple = PlannerConfig.alpha
+    sigma_std: tuple = PlannerConfig.sigma_std
+    sigma_is_std: bool = PlannerConfig.sigma_is_std
 
     def __post_init__(self):
         if self.clock not in ("lockstep", "realtime"):
