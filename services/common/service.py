@@ -42,6 +42,11 @@ def _is_json(enc) -> bool:
     return "json" in s
 
 
+def _reply_codec(query: zenoh.Query):
+    """(encoding, encode function) for replying to ``query``: JSON if it came as JSON."""
+    return (ENC_JSON, codec.encode_json) if _is_json(query.encoding) else (ENC_MSGPACK, codec.encode)
+
+
 class QueryFailed(RuntimeError):
     """A query got no reply in time, or an error reply."""
 
@@ -101,11 +106,8 @@ class Service:
 
     def _on_health(self, query: zenoh.Query) -> None:
         try:
-            msg = self.health()
-            if _is_json(query.encoding):
-                query.reply(query.key_expr, codec.encode_json(msg, "health"), encoding=ENC_JSON)
-            else:
-                query.reply(query.key_expr, codec.encode(msg, "health"), encoding=ENC_MSGPACK)
+            enc, encode = _reply_codec(query)
+            query.reply(query.key_expr, encode(self.health(), "health"), encoding=enc)
         except Exception as exc:  # never let a health query take the service down
             log.exception("health reply failed: %s", exc)
 
@@ -215,7 +217,7 @@ class Service:
 
         def answer(query: zenoh.Query) -> None:
             as_json = _is_json(query.encoding)
-            enc, encode = (ENC_JSON, codec.encode_json) if as_json else (ENC_MSGPACK, codec.encode)
+            enc, encode = _reply_codec(query)
             rid = None
             try:
                 raw = query.payload.to_bytes() if query.payload is not None else b""
@@ -241,9 +243,8 @@ class Service:
             except queue.Full:
                 msg = f"{key}: query queue of {q.maxsize} full, query not served (retry later)"
                 self.reject("overflow", msg)
-                as_json = _is_json(query.encoding)
-                self._reply_err(query, codec.encode_json if as_json else codec.encode, ENC_JSON if as_json else ENC_MSGPACK,
-                                msg, "overflow", None)
+                enc, encode = _reply_codec(query)
+                self._reply_err(query, encode, enc, msg, "overflow", None)
                 query.drop()
 
         def worker() -> None:

@@ -121,17 +121,22 @@ def plan_reply(base: PlannerConfig, req: dict, forecast: dict | None, generator,
     return submit(evaluate_request, cfg, req, window, cand).result()
 
 
-def warm_request(cfg: PlannerConfig, hold: float = 0.0) -> None:
-    """Evaluate one synthetic request on ``cfg`` (loads the compiled kernels and the cached
-    Planner of this thread). ``hold`` keeps the worker busy that long so that a process pool
-    given ``size`` of these at once starts all its processes."""
+def warm_plan(planner: Planner, model: FetchModel) -> None:
+    """One plan at the 'Given' configuration on 3 explicit candidates: loads the compiled
+    kernels and fills ``planner``'s caches. plan() with explicit candidates keeps no state."""
     from services.simulator.episode import THETA_GIVEN
 
     theta0 = np.array(THETA_GIVEN)
-    s0 = FetchModel().fk(theta0)
-    req = {"theta0": theta0, "base": np.zeros(3)}
-    cand = theta0[None] + np.linspace(-0.01, 0.01, 3)[:, None]
-    evaluate_request(cfg, req, np.repeat(s0[None], cfg.H + 1, axis=0), cand)
+    window = np.repeat(model.fk(theta0)[None], planner.config.H + 1, axis=0)
+    planner.plan(theta0, np.zeros(2), window, candidates=theta0[None] + np.linspace(-0.01, 0.01, 3)[:, None])
+
+
+def warm_request(cfg: PlannerConfig, hold: float = 0.0) -> None:
+    """Warm this thread's cached Planner for ``cfg`` (:func:`warm_plan`). ``hold`` keeps the
+    worker busy that long so that a process pool given ``size`` of these at once starts all
+    its processes."""
+    weights, dist = _weights_dist(cfg, {})
+    warm_plan(_planner(cfg, weights, dist), _local.model)
     if hold:
         time.sleep(hold)
 

@@ -30,9 +30,8 @@ from services.common.service import QueryFailed, Service
 from services.common.transport import TransportConfig, add_transport_args, transport_from_args
 from services.planner.candidates import CandidateSet
 from services.planner.core import Planner, PlannerConfig
-from services.planner.pool import PlanPool, plan_reply, planner_config_for
+from services.planner.pool import PlanPool, plan_reply, planner_config_for, warm_plan
 from services.planner.prefetch import CandidatePrefetch
-from services.simulator.episode import THETA_GIVEN
 
 log = logging.getLogger(__name__)
 
@@ -237,8 +236,7 @@ def serve(cfg: PlannerServiceConfig, transport: TransportConfig, ready: threadin
         svc.subscribe(keys.state(cfg.robot), "robot_state", on_state, latest_only=True)  # plan on the newest state
         svc.queryable(keys.plan(cfg.robot), "plan_request", on_plan, workers=max(1, cfg.workers))
         log.info("plan pool warmed up in %.2f s", pool.warm_up())
-        theta_w = np.array(THETA_GIVEN)  # the control path's Planner too (plan() with explicit candidates keeps no state)
-        planner.plan(theta_w, np.zeros(2), np.repeat(model.fk(theta_w)[None], pc.H + 1, axis=0), candidates=theta_w[None])
+        warm_plan(planner, model)  # the control path's Planner too
         if ready is not None:
             ready.set()
         svc.run()
