@@ -36,7 +36,7 @@ FIG5_TRIALS = 10
 
 def make_spec(scenario: str, predictor: str, method: str, H: int, q: float, eta: float, seed: int,
               steps: int, generator: str = "cvae", drift: str | None = None) -> dict:
-    from services.cli import default_drift
+    from services.planner.core import default_drift
 
     return {"scenario": scenario, "predictor": predictor, "method": method, "H": int(H), "q": float(q),
             "eta": float(eta), "seed": int(seed), "steps": int(steps), "generator": generator,
@@ -57,7 +57,7 @@ def planner_config(spec: dict) -> PlannerConfig:
 
 
 def episode_config(spec: dict):
-    from services.simulator.episode import EpisodeConfig
+    from services.inprocess import EpisodeConfig
 
     check_spec(spec)
     return EpisodeConfig(scenario=spec["scenario"], steps=int(spec["steps"]), seed=int(spec["seed"]),
@@ -94,7 +94,7 @@ _PLANNERS: dict = {}
 def _model():
     global _MODEL
     if _MODEL is None:
-        from services.common.robot import FetchModel
+        from services.domain.robot import FetchModel
 
         _MODEL = FetchModel()
     return _MODEL
@@ -105,7 +105,9 @@ def _planner(pc: PlannerConfig) -> RecordingPlanner:
     a test checks that a reused planner gives the fresh planner's episode)."""
     p = _PLANNERS.get(pc)
     if p is None:
-        p = _PLANNERS[pc] = RecordingPlanner(pc, model=_model())
+        from services.sampler.generators import make_generator
+
+        p = _PLANNERS[pc] = RecordingPlanner(pc, model=_model(), generator=make_generator(pc.generator, _model()))
     return p
 
 
@@ -122,7 +124,7 @@ def run_local(spec: dict, traces: bool | None = None) -> dict:
     (the planned tracking part alone, unclipped) and ``control_pose_only = sum |u_bar|^2_R``;
     ``total_alt = tracking + control_tracking_only + pose`` is eq. (20) read with u(t) = u*(0).
     """
-    from services.simulator.episode import run_episode
+    from services.inprocess import run_episode
 
     cfg = episode_config(spec)
     pc = cfg.planner

@@ -5,7 +5,7 @@
                            [--parts table3,table4,table5,figures] [--out DIR]
 
 Grid (Table 3): the 6 methods x {A_P, B_P, A_N, B_N} x Q in {1500 I6, 1100 I6} x eta in {0.3, 0.6};
-P = LSTM forecast with H = 4 (drift 'mean', services.cli.default_drift), N = the known nominal
+P = LSTM forecast with H = 4 (drift 'mean', services.planner.core.default_drift), N = the known nominal
 path with H = 8; R = I9, kappa = w_theta = 1, |Theta| = 20. Trial i uses seed i in every method
 (paired). C_total is eq. (20) as the simulator accounts it (run_episode's total_cost).
 
@@ -242,9 +242,10 @@ def table5(repeats: int = 500, horizons=T5_HORIZONS, methods=T5_METHODS) -> dict
     candidate generation and the control; both divided by the number of candidates evaluated
     (21 = 20 CVAE + the current pose for the PO methods, 1 for NPO).
     """
-    from services.common.robot import FetchModel
-    from services.planner.core import Planner, PlannerConfig
-    from services.simulator.episode import THETA_GIVEN, reference_window, scenario_human, initial_ee
+    from services.domain.robot import FetchModel
+    from services.inprocess import make_planner
+    from services.planner.core import PlannerConfig
+    from services.domain.scenario import THETA_GIVEN, reference_window, scenario_human, initial_ee
 
     model = FetchModel()
     theta0 = np.array(THETA_GIVEN)
@@ -252,8 +253,8 @@ def table5(repeats: int = 500, horizons=T5_HORIZONS, methods=T5_METHODS) -> dict
     for H in horizons:
         for m in methods:
             pc = PlannerConfig(method=m, H=H)
-            human = scenario_human("A", 60, pc, initial_ee(model))
-            pl = Planner(pc, model=model, seed=0)
+            human = scenario_human("A", 60, pc.disturbance(), pc.dt, initial_ee(model))
+            pl = make_planner(pc, model, seed=0)
             ev, tot, ncand = [], [], []
             for i in range(repeats + 10):
                 t = 10 + i % 40
@@ -712,7 +713,7 @@ def main(argv: list[str] | None = None) -> int:
     dispatcher = None
     if a.dispatch == "zenoh":
         from experiments.worker import DISPATCH_PORT, Dispatcher
-        from services.common.transport import TransportConfig
+        from services.runtime.transport import TransportConfig
 
         listen = tuple(a.listen or ()) or (() if a.connect else (f"tcp/127.0.0.1:{DISPATCH_PORT}",))
         dispatcher = Dispatcher(TransportConfig(listen=listen, connect=tuple(a.connect or ())), robot=a.robot)

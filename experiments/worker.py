@@ -51,7 +51,7 @@ def serve(robot: str, wid: str, transport) -> None:
     import zenoh
 
     from experiments.episodes import run_local
-    from services.common.service import Service
+    from services.runtime.service import Service
 
     q: queue.Queue = queue.Queue()
     with Service(f"worker-{wid}", robot, transport) as svc:
@@ -198,7 +198,7 @@ class Dispatcher:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from services.common.transport import TransportConfig, add_transport_args
+    from services.runtime.transport import TransportConfig, add_transport_args
 
     p = argparse.ArgumentParser(prog="darc worker", description="experiment worker: runs episodes sent over Zenoh")
     p.add_argument("--robot", default="fetch")

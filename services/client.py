@@ -17,7 +17,7 @@ import zenoh
 
 from proto import codec, keys
 from proto.schema import SCHEMA_VERSION, ProtoError
-from services.common.transport import DEFAULT_PORTS, TransportConfig, loopback
+from services.runtime.transport import DEFAULT_PORTS, TransportConfig, loopback
 
 
 class PlanError(RuntimeError):

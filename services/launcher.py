@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from proto import keys
-from services.common.transport import TransportConfig, loopback
+from services.runtime.transport import TransportConfig, loopback
 
 log = logging.getLogger(__name__)
 

@@ -21,8 +21,8 @@ from services.bridge import cdr, rmw_zenoh
 from services.bridge.core import (BridgeConfig, BridgeCore, arm_velocities_from_u, arm_vector, base_from_odometry,
                                   clip_command, human_from_pose_stamped, joints_from_joint_state,
                                   quaternion_from_rpy, rpy_from_quaternion, twist_from_u, yaw_from_quaternion)
-from services.common.robot import ARM_JOINTS, FetchModel, rpy_from_matrix
-from services.common.transport import TransportConfig, loopback
+from services.domain.robot import ARM_JOINTS, FetchModel, rpy_from_matrix
+from services.runtime.transport import TransportConfig, loopback
 
 rosbags = pytest.importorskip("rosbags")
 from rosbags.typesys import Stores, get_typestore  # noqa: E402

@@ -10,11 +10,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from services.common.robot import FetchModel
+from services.domain.robot import FetchModel
 from services.planner.core import PlannerConfig
-from services.simulator.episode import THETA_GIVEN, EpisodeConfig, reference_window, run_episode
+from services.domain.scenario import THETA_GIVEN, reference_window
+from services.inprocess import EpisodeConfig, run_episode
 from services.simulator.plant import KinematicPlant
-from services.simulator.scenario import HumanModel, expected_path
+from services.domain.scenario import HumanModel, expected_path
 
 
 @pytest.fixture(scope="module")
@@ -121,13 +122,13 @@ def test_nhu_tracks_worse_than_hu_under_drift(model):
 
 
 def test_cli_run_json():
-    out = subprocess.run([sys.executable, "-m", "services.cli", "run", "--steps", "20", "--json",
+    out = subprocess.run([sys.executable, "-m", "darc.cli", "run", "--steps", "20", "--json",
                           "--method", "NPO-HU"], capture_output=True, text=True, check=True)
     res = json.loads(out.stdout)
     assert res["steps"] == 20 and res["total_cost"] > 0 and res["tracking_error_m"] > 0
 
 
 def test_cli_bad_method_is_a_clear_error():
-    out = subprocess.run([sys.executable, "-m", "services.cli", "run", "--steps", "2", "--method", "XX"],
+    out = subprocess.run([sys.executable, "-m", "darc.cli", "run", "--steps", "2", "--method", "XX"],
                          capture_output=True, text=True)
     assert out.returncode == 2 and "method: expected one of" in out.stderr

@@ -35,7 +35,7 @@ def test_t_distribution_and_paired_tests():
 
 
 def test_episode_wrapper_equals_run_episode_and_splits_eq20():
-    from services.simulator.episode import run_episode
+    from services.inprocess import run_episode
     from experiments.episodes import episode_config
 
     a = make_spec("A", "nominal", "PO-HU", 8, 1500.0, 0.3, 2, 25)

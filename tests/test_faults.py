@@ -14,7 +14,7 @@ import numpy as np
 import zenoh
 
 from proto import codec, keys
-from services.common.transport import TransportConfig, loopback
+from services.runtime.transport import TransportConfig, loopback
 from services.launcher import OFFSET, endpoints
 from tests.test_services import PY, free_base_port, stop, stop_all
 

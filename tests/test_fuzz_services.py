@@ -12,9 +12,9 @@ import zenoh
 
 from proto import codec, keys
 from services.client import PlannerClient
-from services.common.transport import TransportConfig, loopback
+from services.runtime.transport import TransportConfig, loopback
 from services.launcher import OFFSET
-from services.simulator.episode import THETA_GIVEN
+from services.domain.scenario import THETA_GIVEN
 from tests.fuzz import malformed
 from tests.test_faults import NAMES, Watch, launch
 from tests.test_services import free_base_port, stop_all

@@ -1,4 +1,4 @@
-"""Kinematics of the Fetch model (services.common.robot): f, J, Euler conventions, inputs.
+"""Kinematics of the Fetch model (services.domain.robot): f, J, Euler conventions, inputs.
 
 Run with ``-s`` to see the Table 1 comparison printed beside the paper's figures.
 """
@@ -11,7 +11,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from services.common.robot import (
+from services.domain.robot import (
     NPOSE,
     NTHETA,
     FetchModel,
@@ -193,10 +193,10 @@ def test_phi_column_of_jacobian_is_z_cross_p(model):
 
 
 def test_compiled_fk_jacobian_and_dls_equal_pinocchio():
-    """services.common.fastfk.FastDLS walks the Pinocchio model's chain: its FK and Euler-rate
+    """services.domain.fastfk.FastDLS walks the Pinocchio model's chain: its FK and Euler-rate
     Jacobian equal FetchModel's, and its damped least squares equal the Pinocchio reference."""
-    from services.common.fastfk import FastDLS
-    from services.planner.candidates import dls_refine, dls_refine_reference
+    from services.domain.fastfk import FastDLS
+    from services.domain.candidates import dls_refine, dls_refine_reference
 
     model = FetchModel()
     rng = np.random.default_rng(7)

@@ -3,11 +3,13 @@
 import numpy as np
 import pytest
 
-from services.common.robot import FetchModel, wrap_angle
+from services.domain.robot import FetchModel, wrap_angle
 from services.planner import riccati
-from services.planner.candidates import NullSpaceGenerator, dls_refine
+from services.sampler.generators import NullSpaceGenerator
+from services.domain.candidates import dls_refine
 from services.planner.core import METHODS, Planner, PlannerConfig, terminal_cost
-from services.simulator.episode import THETA_GIVEN
+from services.domain.scenario import THETA_GIVEN
+from services.inprocess import make_planner
 
 THETA0 = np.array(THETA_GIVEN)
 
@@ -78,7 +80,7 @@ def test_terminal_cost_closed_form(model):
 def test_plan_combines_pose_and_tracking_control(model):
     rng = np.random.default_rng(1)
     cfg = PlannerConfig(method="PO-HU", H=8)
-    pl = Planner(cfg, model=model, seed=0)
+    pl = make_planner(cfg, model, seed=0)
     res = pl.plan(THETA0, np.zeros(2), window(model, 8, rng))
     assert res.pose_optimised and len(res.candidates) == 21  # theta0 + 20 sampled
     assert np.allclose(res.candidates[0], THETA0)
@@ -91,7 +93,7 @@ def test_plan_combines_pose_and_tracking_control(model):
 
 def test_chosen_candidate_matches_reference_recursion(model):
     rng = np.random.default_rng(2)
-    pl = Planner(PlannerConfig(method="PO-HU", H=6), model=model, seed=1)
+    pl = make_planner(PlannerConfig(method="PO-HU", H=6), model, seed=1)
     win = window(model, 6, rng)
     res = pl.plan(THETA0, np.array([0.3, -0.2]), win)
     th = res.theta_bar
@@ -115,7 +117,7 @@ def test_npo_evaluates_only_current(model):
 
 
 def test_periodic_pose_optimisation_every_five_steps(model):
-    pl = Planner(PlannerConfig(method="pPO-HU"), model=model)
+    pl = make_planner(PlannerConfig(method="pPO-HU"), model)
     rng = np.random.default_rng(0)
     flags = [pl.plan(THETA0, np.zeros(2), window(model, 8, rng)).pose_optimised for _ in range(11)]
     assert flags == [k % 5 == 0 for k in range(11)]
@@ -125,8 +127,8 @@ def test_nhu_zeroes_disturbance_inside_planner(model):
     rng = np.random.default_rng(4)
     win = window(model, 8, rng)
     cand = THETA0[None] + rng.normal(0, 0.02, (5, 8))
-    hu = Planner(PlannerConfig(method="PO-HU", eta=0.6), model=model)
-    nhu = Planner(PlannerConfig(method="PO-NHU", eta=0.6), model=model)
+    hu = make_planner(PlannerConfig(method="PO-HU", eta=0.6), model)
+    nhu = make_planner(PlannerConfig(method="PO-NHU", eta=0.6), model)
     J_hu = hu.plan(THETA0, np.zeros(2), win, candidates=cand).J_star
     J_nhu = nhu.plan(THETA0, np.zeros(2), win, candidates=cand).J_star
     assert not np.allclose(J_hu, J_nhu)
@@ -157,7 +159,7 @@ def test_bad_config_names_argument(kwargs, name):
 
 
 def test_bad_plan_input_names_argument(model):
-    pl = Planner(PlannerConfig(H=4), model=model)
+    pl = make_planner(PlannerConfig(H=4), model)
     good = window(model, 4, np.random.default_rng(0))
     with pytest.raises(ValueError, match=r"r_window: expected shape \(5, 6\) but found \(4, 6\)"):
         pl.plan(THETA0, np.zeros(2), good[:4])
@@ -190,7 +192,7 @@ def test_fused_evaluation_equals_step_by_step(model):
 def test_qp_solver_respects_velocity_limits_in_the_loop(model):
     """solver='qp': the chosen candidate's u(0:H-1) from the CasADi QP stays within u_max, and
     equals the closed form when the limits are far away."""
-    from services.simulator.episode import EpisodeConfig, run_episode
+    from services.inprocess import EpisodeConfig, run_episode
 
     rng = np.random.default_rng(9)
     win = window(model, 8, rng, scale=0.05)
@@ -212,7 +214,7 @@ def test_plan_pool_thread_and_process_agree_after_warm_up(model):
     """A warmed-up process pool has every worker started, and plans a request exactly as the
     thread pool (and as the Planner called directly) does."""
     from services.planner.pool import PlanPool
-    from services.simulator.episode import THETA_GIVEN
+    from services.domain.scenario import THETA_GIVEN
 
     cfg = PlannerConfig()
     theta0 = np.array(THETA_GIVEN)

@@ -11,14 +11,14 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.common.errors import DarcValueError
+from services.domain.errors import DarcValueError
 from services.predictor import lstm as L
 from services.predictor.forecast import (DEFAULT_MODEL_DIR, ConstantVelocityPredictor, Forecast, HoldPredictor,
                                          LSTMPredictor, NominalPredictor, make_predictor)
 from services.predictor.paths import (HOLDOUT_MARGIN, distance_to_scenarios, initial_ee, load_scenario,
                                       random_expected_path, realised_scenario, training_paths, write_scenarios)
-from services.simulator.episode import reference_window
-from services.simulator.scenario import expected_path
+from services.domain.scenario import reference_window
+from services.domain.scenario import expected_path
 
 SHIPPED = (DEFAULT_MODEL_DIR / "lstm.pt").is_file()
 needs_weights = pytest.mark.skipif(not SHIPPED, reason="no shipped LSTM weights in models/lstm")
@@ -284,7 +284,7 @@ def test_all_backends_return_six_poses(n, a, b):
 # ---------------------------------------------------------------------- evaluation and bench
 @needs_weights
 def test_experiment_predictor_output():
-    from services.predictor.evaluate import experiment_predictor
+    from experiments.predictor_eval import experiment_predictor
 
     res = experiment_predictor(seeds=(0,), etas=(0.3,), scenarios=("B",))
     (c,) = res["cells"]

@@ -26,7 +26,7 @@ EXPECTED = ["/world/robot/base_link", "/world/robot/gripper_link", "/world/robot
 def test_record_episode_and_read_back(tmp_path):
     rrd, trace = tmp_path / "ep.rrd", tmp_path / "tr.npz"
     steps = 12
-    out = subprocess.run([sys.executable, "-m", "services.cli", "up", "--steps", str(steps), "--record", str(rrd),
+    out = subprocess.run([sys.executable, "-m", "darc.cli", "up", "--steps", str(steps), "--record", str(rrd),
                           "--trace", str(trace), "--base-port", str(free_base_port()), "--json", "--timeout", "120"],
                          capture_output=True, text=True, timeout=180)
     assert out.returncode == 0, out.stderr

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from services.common.robot import NPOSE, NTHETA, NU, FetchModel, RobotLimits
+from services.domain.robot import NPOSE, NTHETA, NU, FetchModel, RobotLimits
 from services.planner import riccati as rc
 from services.planner.constrained import (
     ConstrainedSolution,

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from services.common.robot import NTHETA, FetchModel, wrap_angle
-from services.planner.candidates import CandidateSet
+from services.domain.robot import NTHETA, FetchModel, wrap_angle
+from services.domain.candidates import CandidateSet
 from services.sampler.cvae import CVAE, cvae_loss, load_model, save_model, train
 from services.sampler.dataset import load_dataset, make_dataset, save_dataset
 from services.sampler.sampler import CVAESampler

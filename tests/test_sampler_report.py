@@ -1,4 +1,4 @@
-"""CVAE evaluation report (services/sampler/report.py) and the compiled batch FK it relies on."""
+"""CVAE evaluation report (experiments/cvae_report.py) and the compiled batch FK it relies on."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from services.common.fastfk import FastFK
-from services.common.robot import FetchModel
-from services.sampler import report
+from services.domain.fastfk import FastFK
+from services.domain.robot import FetchModel
+from experiments import cvae_report as report
 
 torch.set_num_threads(1)
 

@@ -14,8 +14,8 @@ import zenoh
 
 from proto import codec, keys
 from proto.schema import SCHEMA_VERSION
-from services.common.transport import TransportConfig, loopback
-from services.simulator.episode import THETA_GIVEN
+from services.runtime.transport import TransportConfig, loopback
+from services.domain.scenario import THETA_GIVEN
 from tests.test_services import PY, free_base_port
 
 
@@ -27,7 +27,7 @@ def command(step: int, v: float) -> bytes:
 
 def test_mtls_and_access_control(tmp_path):
     certs = tmp_path / "certs"
-    assert subprocess.run([PY, "-m", "services.cli", "certs", "--out", str(certs)], capture_output=True).returncode == 0
+    assert subprocess.run([PY, "-m", "darc.cli", "certs", "--out", str(certs)], capture_output=True).returncode == 0
     port = free_base_port() + 1
     trace = tmp_path / "trace.npz"
     sim = subprocess.Popen([PY, "-m", "services.simulator", "--secure", str(certs), "--clock", "realtime", "--rate", "20",

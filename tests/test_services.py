@@ -14,11 +14,12 @@ import numpy as np
 import pytest
 
 from services.client import PlanError, PlannerClient
-from services.common.robot import FetchModel
-from services.common.transport import TransportConfig, loopback
+from services.domain.robot import FetchModel
+from services.runtime.transport import TransportConfig, loopback
 from services.launcher import OFFSET, endpoints, free_base_port
 from services.planner.core import Planner, PlannerConfig
-from services.simulator.episode import THETA_GIVEN, EpisodeConfig, run_episode
+from services.domain.scenario import THETA_GIVEN
+from services.inprocess import EpisodeConfig, run_episode
 
 PY = sys.executable
 
@@ -63,7 +64,7 @@ def wait_alive(client: PlannerClient, names, timeout: float = 30.0) -> None:
 def test_lockstep_episode_over_services_equals_in_process(tmp_path, method, backend, H):
     base = free_base_port()
     trace = tmp_path / "trace.npz"
-    out = subprocess.run([PY, "-m", "services.cli", "up", "--steps", "40", "--seed", "3", "--method", method,
+    out = subprocess.run([PY, "-m", "darc.cli", "up", "--steps", "40", "--seed", "3", "--method", method,
                           "--backend", backend, "-H", str(H),
                           "--base-port", str(base), "--trace", str(trace), "--json", "--timeout", "120",
                           "--logdir", str(tmp_path / "logs")],
@@ -148,7 +149,7 @@ def test_cli_plan_command(planner_services):
     base_eps = [a for i, a in enumerate(procs["planner"].args) if i and procs["planner"].args[i - 1] == "--listen"]
     req = json.dumps({"theta0": list(THETA_GIVEN), "base": [0, 0, 0], "reference": reference_window(2).tolist(),
                       "H": 2, "method": "NPO-NHU"})
-    out = subprocess.run([PY, "-m", "services.cli", "plan", "--json", req, "--connect", base_eps[0]],
+    out = subprocess.run([PY, "-m", "darc.cli", "plan", "--json", req, "--connect", base_eps[0]],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     rep = json.loads(out.stdout)
@@ -159,7 +160,7 @@ def test_router_and_clients_on_a_second_endpoint(tmp_path):
     """deploy/zenoh/router.json5 + client.json5: a router on its own endpoint, sampler and
     planner as Zenoh clients of it, a plan query through the router."""
     port = free_base_port() + 7
-    router = subprocess.Popen([PY, "-m", "services.common.router", "--zenoh-config", "deploy/zenoh/router.json5",
+    router = subprocess.Popen([PY, "-m", "services.runtime.router", "--zenoh-config", "deploy/zenoh/router.json5",
                                "--listen", loopback(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                               start_new_session=True)
     procs = []
@@ -222,7 +223,7 @@ def test_realtime_deadman_stops_the_robot(tmp_path):
 
 def test_plan_load_no_lost_or_mismatched_replies():
     """darc bench plan-load's machinery at a modest rate: every query answered by its own reply."""
-    from services.planner.load import bench_plan_load
+    from services.bench.plan_load import bench_plan_load
 
     res = bench_plan_load(clients=2, rate=100.0, seconds=3.0, base_port=free_base_port())
     assert res["sent"] >= 290
@@ -234,7 +235,7 @@ def test_up_with_the_bridge_in_the_simulators_place(tmp_path):
     """darc up --bridge starts the services with the ROS 2 bridge instead of the simulator and
     stops them all on SIGINT."""
     base = free_base_port()
-    p = subprocess.Popen([PY, "-m", "services.cli", "up", "--bridge", "--base-port", str(base), "--logdir", str(tmp_path)],
+    p = subprocess.Popen([PY, "-m", "darc.cli", "up", "--bridge", "--base-port", str(base), "--logdir", str(tmp_path)],
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         with PlannerClient(connect=[loopback(base + OFFSET[n]) for n in ("planner", "bridge")], timeout=3.0) as c:
@@ -253,7 +254,7 @@ def test_queryable_overflow_answers_an_error():
     import zenoh
 
     from proto import codec
-    from services.common.service import Service
+    from services.runtime.service import Service
 
     base = free_base_port()
     release = threading.Event()
@@ -295,7 +296,7 @@ def test_latest_only_subscription_hands_over_the_newest_sample():
     import zenoh
 
     from proto import codec
-    from services.common.service import Service
+    from services.runtime.service import Service
 
     base = free_base_port()
     seen, first = [], threading.Event()

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from services.common.robot import ARM_JOINTS, NU, FetchModel
+from services.domain.robot import ARM_JOINTS, NU, FetchModel
 
 TORSO_JOINT = "torso_lift_joint"
 TORSO_RANGE = (0.0, 0.38615)
@@ -43,7 +43,7 @@ def quat_normalized(x: float, y: float, z: float, w: float) -> tuple[float, floa
 
 def rpy_from_quaternion(x: float, y: float, z: float, w: float) -> np.ndarray:
     """ZYX Euler ``[roll, pitch, yaw]`` with ``R = Rz(yaw) Ry(pitch) Rx(roll)`` (DARC's
-    convention, as :func:`services.common.robot.rpy_from_matrix`)."""
+    convention, as :func:`services.domain.robot.rpy_from_matrix`)."""
     x, y, z, w = quat_normalized(x, y, z, w)
     roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
     sp = max(-1.0, min(1.0, 2.0 * (w * y - z * x)))

@@ -23,9 +23,9 @@ from dataclasses import dataclass
 from proto import keys
 from services.bridge import rmw_zenoh
 from services.bridge.core import BridgeConfig, BridgeCore, arm_velocities_from_u, twist_from_u
-from services.common.config import from_file_and_args
-from services.common.service import Service
-from services.common.transport import TransportConfig, add_transport_args, transport_from_args
+from services.runtime.config import from_file_and_args
+from services.runtime.service import Service
+from services.runtime.transport import TransportConfig, add_transport_args, transport_from_args
 
 log = logging.getLogger(__name__)
 

@@ -36,7 +36,7 @@ Constraints (each optional)
   ``+inf`` entries leave that input free);
 * joint positions over the horizon,
   ``theta(k) = theta_bar + dt * sum_{j<k} u[1:](j) in [lower, upper]`` for k = 1..H, for the
-  bounded joints of a :class:`services.common.robot.RobotLimits` (continuous joints and the
+  bounded joints of a :class:`services.domain.robot.RobotLimits` (continuous joints and the
   heading phi are skipped; ``limits.continuous`` marks them).
 
 Solver
@@ -58,9 +58,11 @@ from typing import NamedTuple
 import casadi as ca
 import numpy as np
 
-from services.common.errors import DarcValueError, check_array
-from services.common.robot import NPOSE, NTHETA, NU
-from services.planner.riccati import CostWeights, Disturbance, check_horizon
+from services.domain.errors import DarcValueError, check_array
+from services.domain.robot import NPOSE, NTHETA, NU
+from services.domain.cost import CostWeights
+from services.domain.human import Disturbance
+from services.planner.riccati import check_horizon
 
 #: Solvers accepted by :func:`solve_constrained` with their casadi options.
 SOLVERS = {
@@ -306,7 +308,7 @@ def solve_constrained(
     Raises
     ------
     ValueError
-        (:class:`~services.common.errors.DarcValueError`) naming the argument on bad shapes,
+        (:class:`~services.domain.errors.DarcValueError`) naming the argument on bad shapes,
         non-finite values, ``u_max <= 0``, ``dt <= 0``, ``theta_bar`` outside its limits, or
         only one of ``theta_bar`` / ``limits`` given.
     """

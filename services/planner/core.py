@@ -2,7 +2,7 @@
 
 One call of :meth:`Planner.plan` does, for the current configuration ``theta0`` and base pose:
 
-1. candidate set Theta (from a :class:`~services.planner.candidates.CandidateGenerator`, or
+1. candidate set Theta (from a :class:`~services.domain.candidates.CandidateGenerator`, or
    ``{theta0}`` without pose optimisation);
 2. for every candidate: ``J(theta_bar)``, ``B(theta_bar)``, the Riccati recursion of Theorem 1
    and ``J*(theta_bar)`` (one batched/compiled call for the whole set);
@@ -21,12 +21,14 @@ from typing import NamedTuple
 
 import numpy as np
 
-from services.common.errors import DarcValueError, check_array
-from services.common.robot import NPOSE, NTHETA, NU, FetchModel, wrap_angle
+from services.domain import cost, human
+from services.domain.candidates import CandidateGenerator
+from services.domain.cost import CostWeights
+from services.domain.errors import DarcValueError, check_array
+from services.domain.human import Disturbance
+from services.domain.robot import NPOSE, NTHETA, NU, FetchModel, wrap_angle
 from services.planner import riccati
-from services.planner.candidates import GENERATORS, CandidateGenerator, make_generator
 from services.planner.fast import FusedEvaluator
-from services.planner.riccati import CostWeights, Disturbance
 
 
 @dataclass(frozen=True)
@@ -60,6 +62,12 @@ METHODS: dict[str, Method] = {
 """Table 3's methods; ``PO-HU-1`` is PO-HU with |Theta| = 1."""
 
 
+def default_drift(backend: str) -> str:
+    """DESIGN decision 6, by measurement (darc experiment predictor): forecast-as-mean for the
+    LSTM, the paper's alpha-on-top for the nominal path."""
+    return "mean" if backend == "lstm" else "add"
+
+
 def get_method(name: str) -> Method:
     try:
         return METHODS[name]
@@ -78,23 +86,24 @@ class PlannerConfig:
     human's mean drift alpha enters (DESIGN decision 6): 'add' subtracts D alpha from every
     reference increment (the paper; right for the nominal path), 'mean' treats the reference as
     the mean path already (a forecast that learned the drift) and zeroes alpha, keeping Sigma.
-    generator : candidate generator of the PO methods: 'cvae' (refined onto the exact pose),
-    'cvae-raw' (the paper's filter only) or 'nullspace' (the stand-in). evaluator : ``compiled``
+    generator : name of the candidate generator of the PO methods, built by whoever runs the
+    planner (the sampler service, or ``services.inprocess``): 'cvae' (refined onto the exact
+    pose), 'cvae-raw' (the paper's filter only) or 'nullspace' (the stand-in). evaluator : ``compiled``
     (numba kernel) or ``numpy``. solver : ``closed_form`` (eq. (9)) or ``qp`` (CasADi QP with
     the robot's velocity limits for the chosen candidate).
     """
 
     method: str = "PO-HU"
     H: int = 8
-    dt: float = 0.1
-    tau: float = 0.1
-    q_weight: float = 1500.0
+    dt: float = cost.DT
+    tau: float = cost.DT
+    q_weight: float = cost.Q_WEIGHT
     r_weight: float = 1.0
     kappa: float = 1.0
     w_theta: float = 1.0
-    alpha: tuple[float, float, float] = (0.0035, 0.0055, 0.0027)
-    sigma_std: tuple[float, float, float] = (0.011, 0.02, 0.013)
-    eta: float = 0.3
+    alpha: tuple[float, float, float] = human.ALPHA
+    sigma_std: tuple[float, float, float] = human.SIGMA_STD
+    eta: float = human.ETA
     sigma_is_std: bool = True
     evaluator: str = "compiled"
     solver: str = "closed_form"
@@ -111,8 +120,6 @@ class PlannerConfig:
                 raise DarcValueError(f"{name}: expected a finite value > 0 but found {v}")
         if self.evaluator not in riccati.EVALUATORS:
             raise DarcValueError(f"evaluator: expected one of {sorted(riccati.EVALUATORS)} but found {self.evaluator!r}")
-        if self.generator not in GENERATORS:
-            raise DarcValueError(f"generator: expected one of {list(GENERATORS)} but found {self.generator!r}")
         if self.drift not in ("add", "mean"):
             raise DarcValueError(f"drift: expected 'add' or 'mean' but found {self.drift!r}")
         if self.solver not in ("closed_form", "qp"):
@@ -128,9 +135,7 @@ class PlannerConfig:
         """The human model's (alpha, Sigma). DESIGN decision 4: entries of ``sigma_std`` are
         per-step standard deviations scaled by eta (``Sigma = diag((eta std)^2)``); with
         ``sigma_is_std=False`` the paper's literal ``Sigma = eta diag(std)`` is used."""
-        s = np.asarray(self.sigma_std, dtype=float)
-        Sigma = np.diag((self.eta * s) ** 2) if self.sigma_is_std else self.eta * np.diag(s)
-        return Disturbance(alpha=np.asarray(self.alpha, dtype=float), Sigma=Sigma)
+        return human.disturbance(self.eta, self.alpha, self.sigma_std, self.sigma_is_std)
 
 
 class PlanResult(NamedTuple):
@@ -210,7 +215,7 @@ class Planner:
         self.config = config
         self.method = get_method(config.method)
         self.model = model or FetchModel()
-        self.generator = generator or make_generator(config.generator, self.model)
+        self.generator = generator
         self.seed = int(seed)
         self.weights = weights or config.weights()
         self.dist_true = disturbance or config.disturbance()
@@ -272,6 +277,9 @@ class Planner:
         ahead of the forecast, or ahead of the state for a predicted theta0, and pass it to
         :meth:`plan` as ``pregenerated``."""
         step = self.step if step is None else step
+        if self.generator is None:
+            raise DarcValueError(f"method {self.config.method}: pose optimisation needs a candidate generator "
+                                 "but the Planner was built without one")
         return self.generator.generate(theta0, self.method.n_candidates, candidate_seed(self.seed, step))
 
     def plan(self, theta0: np.ndarray, base_xy: np.ndarray, r_window: np.ndarray,

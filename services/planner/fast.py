@@ -15,7 +15,7 @@ import numpy as np
 import pinocchio as pin
 from numba import njit
 
-from services.common.robot import NPOSE, NTHETA, NU, FetchModel
+from services.domain.robot import NPOSE, NTHETA, NU, FetchModel
 from services.planner.riccati import _kernel
 
 TWO_PI = 2.0 * math.pi

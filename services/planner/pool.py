@@ -16,10 +16,11 @@ from dataclasses import replace
 
 import numpy as np
 
-from services.common.errors import DarcValueError
-from services.common.robot import NPOSE, NTHETA, FetchModel
+from services.domain.errors import DarcValueError
+from services.domain.robot import NPOSE, NTHETA, FetchModel
 from services.planner.core import Planner, PlannerConfig, candidate_seed, get_method
-from services.planner.riccati import CostWeights, Disturbance
+from services.domain.cost import CostWeights
+from services.domain.human import Disturbance
 
 _local = threading.local()
 
@@ -98,7 +99,7 @@ def reference_for(cfg: PlannerConfig, req: dict, forecast: dict | None) -> np.nd
         return ref
     if forecast is None:
         raise DarcValueError("plan_request.reference: omitted, and the planner has no forecast yet to use instead")
-    from services.planner.service import window_from_forecast
+    from services.planner.control import window_from_forecast
 
     return window_from_forecast(forecast, cfg.H)
 
@@ -124,7 +125,7 @@ def plan_reply(base: PlannerConfig, req: dict, forecast: dict | None, generator,
 def warm_plan(planner: Planner, model: FetchModel) -> None:
     """One plan at the 'Given' configuration on 3 explicit candidates: loads the compiled
     kernels and fills ``planner``'s caches. plan() with explicit candidates keeps no state."""
-    from services.simulator.episode import THETA_GIVEN
+    from services.domain.scenario import THETA_GIVEN
 
     theta0 = np.array(THETA_GIVEN)
     window = np.repeat(model.fk(theta0)[None], planner.config.H + 1, axis=0)

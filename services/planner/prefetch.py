@@ -3,7 +3,7 @@
 A step's candidate set is a function of (theta0, episode seed, step) alone
 (:meth:`~services.planner.core.Planner.candidate_set`). Once the command of step k is out, the
 configuration of step k+1 is known in advance whenever the plant follows the command: it is
-:meth:`~services.common.robot.FetchModel.integrate` of theta0(k) and u(k), the function the
+:meth:`~services.domain.robot.FetchModel.integrate` of theta0(k) and u(k), the function the
 plant itself steps with. :class:`CandidatePrefetch` starts that draw right after the command
 and, when state k+1 arrives, uses it only if the state's theta0 equals the predicted one
 exactly; otherwise (saturation, a missed command, a real robot) it draws for the actual
@@ -19,7 +19,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 
 import numpy as np
 
-from services.common.robot import FetchModel
+from services.domain.robot import FetchModel
 
 
 class CandidatePrefetch:

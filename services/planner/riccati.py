@@ -36,74 +36,17 @@ Three evaluators of the same recursion are provided and agree to 1e-9 (tests):
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
-from services.common.errors import DarcValueError, check_array, check_spd
-from services.common.robot import NPOSE, NU, wrap_angle
+from services.domain.errors import DarcValueError, check_array, check_spd
+from services.domain.cost import CostWeights, pose_error
+from services.domain.human import D_DEFAULT, Disturbance
+from services.domain.robot import NPOSE, NU, wrap_angle
 
-D_DEFAULT = np.vstack([np.eye(3), np.zeros((3, 3))])
-"""Disturbance map D = [I3 0]' (6, 3): the human disturbs position only."""
-
-
-# ---------------------------------------------------------------------------- inputs
-@dataclass(frozen=True, eq=False)
-class CostWeights:
-    """Weights of problem (5), validated.
-
-    Attributes
-    ----------
-    Q : (6, 6)  tracking weight, symmetric PSD.
-    R : (9, 9)  control weight, symmetric PD.
-    kappa : float >= 0   weight of ``|theta_bar - theta0|^2``.
-    w_theta : float >= 0 weight of the joint-limit penalty.
-    """
-
-    Q: np.ndarray
-    R: np.ndarray
-    kappa: float = 1.0
-    w_theta: float = 1.0
-
-    def __post_init__(self):
-        Q = check_spd("Q", check_array("Q", self.Q, (NPOSE, NPOSE)), semi=True)
-        R = check_spd("R", check_array("R", self.R, (NU, NU)), semi=False)
-        for name in ("kappa", "w_theta"):
-            v = getattr(self, name)
-            if not np.isfinite(v) or v < 0:
-                raise DarcValueError(f"{name}: expected a finite value >= 0 but found {v}")
-        object.__setattr__(self, "Q", Q)
-        object.__setattr__(self, "R", R)
-
-    @classmethod
-    def paper(cls, q: float = 1500.0) -> "CostWeights":
-        """Q = q I6, R = I9, kappa = w_theta = 1 (Section 5.2)."""
-        return cls(Q=q * np.eye(NPOSE), R=np.eye(NU), kappa=1.0, w_theta=1.0)
-
-
-@dataclass(frozen=True, eq=False)
-class Disturbance:
-    """Human disturbance ``omega ~ N(alpha, Sigma)`` per step, mapped by D (6, 3)."""
-
-    alpha: np.ndarray
-    Sigma: np.ndarray
-    D: np.ndarray = field(default_factory=D_DEFAULT.copy)
-
-    def __post_init__(self):
-        D = check_array("D", self.D, (NPOSE, None))
-        m = D.shape[1]
-        alpha = check_array("alpha", self.alpha, (m,))
-        Sigma = check_spd("Sigma", check_array("Sigma", self.Sigma, (m, m)), semi=True)
-        object.__setattr__(self, "D", D)
-        object.__setattr__(self, "alpha", alpha)
-        object.__setattr__(self, "Sigma", Sigma)
-
-    @classmethod
-    def none(cls) -> "Disturbance":
-        """alpha = 0, Sigma = 0 (the NHU methods)."""
-        return cls(alpha=np.zeros(3), Sigma=np.zeros((3, 3)))
+__all__ = ["CostWeights", "Disturbance", "D_DEFAULT", "pose_error"]  # re-exported: the recursion's inputs
 
 
 def check_horizon(H: int) -> int:
@@ -123,13 +66,6 @@ def increments(r_tilde: np.ndarray, dist: Disturbance) -> np.ndarray:
     diff = r[:-1] - r[1:]
     diff[:, 3:] = wrap_angle(diff[:, 3:])
     return diff - dist.D @ dist.alpha
-
-
-def pose_error(s: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """``e = s - r`` with orientation wrapped to (-pi, pi]; (..., 6)."""
-    e = np.asarray(s, dtype=float) - np.asarray(r, dtype=float)
-    e[..., 3:] = wrap_angle(e[..., 3:])
-    return e
 
 
 def input_matrix(phi: np.ndarray, J: np.ndarray, dt: float) -> np.ndarray:

@@ -24,11 +24,12 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from proto import keys
-from services.common.config import from_file_and_args
-from services.common.robot import NPOSE, NTHETA, FetchModel
-from services.common.service import QueryFailed, Service
-from services.common.transport import TransportConfig, add_transport_args, transport_from_args
-from services.planner.candidates import CandidateSet
+from services.runtime.config import from_file_and_args
+from services.domain.robot import NPOSE, NTHETA, FetchModel
+from services.runtime.service import QueryFailed, Service
+from services.runtime.transport import TransportConfig, add_transport_args, transport_from_args
+from services.domain.candidates import CandidateSet
+from services.planner.control import window_constant_velocity, window_from_forecast
 from services.planner.core import Planner, PlannerConfig
 from services.planner.pool import PlanPool, plan_reply, planner_config_for, warm_plan
 from services.planner.prefetch import CandidatePrefetch
@@ -144,22 +145,6 @@ class Inputs:
                     return None
                 self.cv.wait(min(left, 0.05))
             return self.forecasts[step]
-
-
-def window_from_forecast(fc: dict, H: int) -> np.ndarray:
-    """[r(k), r(k+1..k+H)] from a forecast message; past its last pose the last pose is held."""
-    poses = fc["poses"]
-    idx = np.minimum(np.arange(H), len(poses) - 1)
-    return np.vstack([fc["observed"][None], poses[idx]])
-
-
-def window_constant_velocity(human: list[dict], H: int) -> np.ndarray | None:
-    """Fallback window from the last two observed poses (None if fewer than one)."""
-    if not human:
-        return None
-    r = human[-1]["pose"]
-    v = (r - human[-2]["pose"]) / max(1, human[-1]["step"] - human[-2]["step"]) if len(human) == 2 else np.zeros(NPOSE)
-    return r[None] + np.arange(H + 1)[:, None] * v[None]
 
 
 def serve(cfg: PlannerServiceConfig, transport: TransportConfig, ready: threading.Event | None = None) -> None:

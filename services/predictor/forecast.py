@@ -25,7 +25,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from services.common.errors import DarcValueError, check_array
+from services.domain.errors import DarcValueError, check_array
 from services.predictor.lstm import N_FUTURE, N_PAST, NPOSE, NumpyLSTM, from_relative, load_model, numpy_weights, to_relative, wrap
 
 DEFAULT_MODEL_DIR = Path(__file__).resolve().parents[2] / "models" / "lstm"

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from services.common.errors import DarcValueError, check_array
+from services.domain.errors import DarcValueError, check_array
 
 N_PAST = 10
 N_FUTURE = 6

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from services.common.errors import DarcValueError, check_array
-from services.simulator.scenario import DESIGN_WAYPOINTS, SCENARIOS, HumanModel, expected_path
+from services.domain.errors import DarcValueError, check_array
+from services.domain.scenario import DESIGN_WAYPOINTS, SCENARIOS, HumanModel, expected_path
 
 REPO = Path(__file__).resolve().parents[2]
 SCENARIO_DIR = REPO / "deploy" / "scenarios"
@@ -33,8 +33,8 @@ HOLDOUT_MARGIN = 0.5
 @lru_cache(maxsize=1)
 def initial_ee() -> np.ndarray:
     """The robot's initial end-effector pose f(THETA_GIVEN), base at the origin : (6,)."""
-    from services.common.robot import FetchModel
-    from services.simulator.episode import THETA_GIVEN
+    from services.domain.robot import FetchModel
+    from services.domain.scenario import THETA_GIVEN
 
     return np.asarray(FetchModel().fk(np.array(THETA_GIVEN)), dtype=float).copy()
 
@@ -156,7 +156,7 @@ def training_paths(n: int, seed: int, steps: int = DESIGN_WAYPOINTS,
 
     Each expected path is redrawn until it is at least :data:`HOLDOUT_MARGIN` from A and B,
     then realised by eq. (1) with the planner's default alpha and Sigma(eta)."""
-    from services.planner.core import PlannerConfig
+    from services.domain.human import disturbance
 
     if n < 1:
         raise DarcValueError(f"n: expected >= 1 but found {n}")
@@ -168,7 +168,7 @@ def training_paths(n: int, seed: int, steps: int = DESIGN_WAYPOINTS,
             if min(distance_to_scenarios(e).values()) > HOLDOUT_MARGIN:
                 break
         eta = rng.uniform(*eta_range)
-        dist = PlannerConfig(eta=float(eta)).disturbance()
+        dist = disturbance(float(eta))
         paths.append(HumanModel(e, dist.alpha, dist.Sigma).realise(rng))
         etas[i] = eta
     return paths, etas
@@ -176,8 +176,8 @@ def training_paths(n: int, seed: int, steps: int = DESIGN_WAYPOINTS,
 
 def realised_scenario(name: str, eta: float, seed: int, steps: int = DESIGN_WAYPOINTS) -> np.ndarray:
     """A realised path of scenario ``name`` at ``eta`` (held out from training) : (steps, 6)."""
-    from services.planner.core import PlannerConfig
+    from services.domain.human import disturbance
 
-    dist = PlannerConfig(eta=float(eta)).disturbance()
+    dist = disturbance(float(eta))
     human = HumanModel(designed_path(name, steps), dist.alpha, dist.Sigma)
     return human.realise(np.random.default_rng([seed, 1]))

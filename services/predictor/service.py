@@ -17,13 +17,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from proto import keys
-from services.common.config import from_file_and_args
-from services.common.robot import FetchModel
-from services.common.service import Service
-from services.common.transport import TransportConfig, add_transport_args, transport_from_args
-from services.planner.core import PlannerConfig
+from services.runtime.config import from_file_and_args
+from services.domain.robot import FetchModel
+from services.runtime.service import Service
+from services.runtime.transport import TransportConfig, add_transport_args, transport_from_args
+from services.domain import cost, human
+from services.domain.human import Disturbance
 from services.predictor.forecast import BACKENDS, make_predictor
-from services.simulator.episode import initial_ee, scenario_human
+from services.domain.scenario import initial_ee, scenario_human
 
 log = logging.getLogger(__name__)
 
@@ -38,8 +39,8 @@ class PredictorConfig:
     backend: str = "nominal"
     scenario: str = "A"
     steps: int = 500
-    alpha: tuple = PlannerConfig.alpha
-    dt: float = PlannerConfig.dt
+    alpha: tuple = human.ALPHA
+    dt: float = cost.DT
     horizon: int = 24
     history: int = 32
 
@@ -50,8 +51,8 @@ class PredictorConfig:
 
 def build_predictor(cfg: PredictorConfig):
     if cfg.backend == "nominal":
-        pc = PlannerConfig(alpha=tuple(cfg.alpha), dt=cfg.dt, tau=cfg.dt)
-        nominal = scenario_human(cfg.scenario, cfg.steps, pc, initial_ee(FetchModel())).nominal
+        dist = Disturbance(alpha=np.asarray(cfg.alpha, dtype=float), Sigma=np.zeros((3, 3)))  # the nominal needs alpha only
+        nominal = scenario_human(cfg.scenario, cfg.steps, dist, cfg.dt, initial_ee(FetchModel())).nominal
         return make_predictor("nominal", nominal=nominal, horizon=cfg.horizon)
     return make_predictor(cfg.backend)
 

@@ -7,10 +7,10 @@ import time
 
 import numpy as np
 
-from services.common.robot import FetchModel, wrap_angle
-from services.planner.bench import pin_one_core
+from services.domain.robot import FetchModel, wrap_angle
+from services.runtime.affinity import pin_one_core
 from services.sampler.sampler import CVAESampler
-from services.simulator.episode import THETA_GIVEN
+from services.domain.scenario import THETA_GIVEN
 
 
 def bench_sampler(samples=(100, 200), repeats: int = 300, k: int = 20) -> dict:

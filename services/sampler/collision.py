@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
-from services.common.robot import FetchModel
+from services.domain.robot import FetchModel
 
 
 class SelfCollision:

@@ -38,7 +38,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from services.common.robot import NPOSE, NTHETA, FetchModel
+from services.domain.robot import NPOSE, NTHETA, FetchModel
 from services.sampler.torch_fk import TorchFK, pose_residual
 
 LATENT = 20

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from services.common.errors import DarcValueError
-from services.common.robot import FetchModel
+from services.domain.errors import DarcValueError
+from services.domain.robot import FetchModel
 
 KEYS = ("theta0", "theta", "s")
 

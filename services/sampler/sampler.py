@@ -1,5 +1,5 @@
 """CVAE candidate generator (paper Section 5.1 selection), same protocol as
-:class:`services.planner.candidates.NullSpaceGenerator`.
+:class:`services.sampler.generators.NullSpaceGenerator`.
 
 ``generate(theta0, K, rng)``: condition on ``s = f(theta0)`` and ``theta0``; decode
 ``n_samples`` latent draws ``xi ~ N(0, I)`` in one batched forward pass; drop candidates that
@@ -19,10 +19,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from services.common.errors import DarcValueError, check_array
-from services.common.robot import NTHETA, FetchModel, wrap_angle
-from services.planner.candidates import CandidateSet, dls_refine
-from services.common.fastfk import FastFK
+from services.domain.errors import DarcValueError, check_array
+from services.domain.robot import NTHETA, FetchModel, wrap_angle
+from services.domain.candidates import CandidateSet, dls_refine
+from services.domain.fastfk import FastFK
 from services.sampler.cvae import CVAE, load_model
 
 

@@ -15,12 +15,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from proto import keys
-from services.common.config import from_file_and_args
-from services.common.robot import FetchModel
-from services.common.service import Service
-from services.common.transport import TransportConfig, add_transport_args, transport_from_args
-from services.planner.candidates import GENERATORS, make_generator
-from services.simulator.episode import THETA_GIVEN
+from services.runtime.config import from_file_and_args
+from services.domain.robot import FetchModel
+from services.runtime.service import Service
+from services.runtime.transport import TransportConfig, add_transport_args, transport_from_args
+from services.sampler.generators import GENERATORS, make_generator
+from services.domain.scenario import THETA_GIVEN
 
 log = logging.getLogger(__name__)
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from services.common.robot import NTHETA, FetchModel
+from services.domain.robot import NTHETA, FetchModel
 
 _AXIS_OF = {"RX": 0, "RY": 1, "RZ": 2, "RUBX": 0, "RUBY": 1, "RUBZ": 2}
 

@@ -1,6 +1,6 @@
-"""One closed-loop co-transportation episode: the simulation core (human per eq. (1) + plant,
-cost of eq. (20)) and the in-process loop that closes it with the planner. The simulator
-service drives the same :class:`Simulation` over Zenoh.
+"""The simulated world of one co-transportation episode: the human per eq. (1), the plant and
+the cost of eq. (20). The simulator service drives :class:`Simulation` over Zenoh;
+``services.inprocess`` closes the same loop with the planner in one process.
 
 Cost per eq. (20): ``C_total = sum_{t=1}^{T} e(t)' Q e(t) + u(t)' R u(t) + kappa |theta_bar*(t) - theta(t)|^2``
 with ``u`` the command the plant applied (after its saturation) and ``theta`` the configuration
@@ -9,40 +9,53 @@ the plan started from.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 
-from services.common.errors import DarcValueError, check_array
-from services.common.robot import NPOSE, NTHETA, NU, FetchModel, wrap_angle
-from services.planner.core import Planner, PlannerConfig
-from services.planner.riccati import pose_error
+from services.domain import cost, human
+from services.domain.cost import CostWeights, pose_error, stage_cost
+from services.domain.errors import DarcValueError, check_array
+from services.domain.human import Disturbance
+from services.domain.robot import NPOSE, NTHETA, NU, FetchModel, wrap_angle
+from services.domain.scenario import SCENARIOS, THETA_GIVEN, initial_ee, scenario_human
 from services.simulator.plant import KinematicPlant, Plant, RobotState
-from services.simulator.scenario import HumanModel, expected_path
-
-#: The paper's Table 1 'Given' configuration, used as the initial pose.
-THETA_GIVEN = (0.0, 0.2, -0.18, -0.5, -0.68, -0.24, 0.95, 2.1)
-
 
 @dataclass(frozen=True)
-class EpisodeConfig:
-    """scenario : 'A' or 'B'. steps : control steps T. seed : human and candidate seed.
-    planner : the planner's settings (method, H, Q, eta, ...); the human model and the cost
-    of eq. (20) use the same alpha, Sigma, Q, R, kappa. theta_init : initial (8,).
-    predictor : where the reference comes from: 'nominal' (the known path, the paper's N
-    experiments), 'lstm' (P experiments), 'constant_velocity' or 'hold'."""
+class SimulationConfig:
+    """One episode of the simulated world: the scenario, the human model of eq. (1) and the
+    weights of the cost of eq. (20).
+
+    scenario : 'A' or 'B'. steps : control steps T. seed : the human's seed. theta_init :
+    initial (8,). dt : control period (s). eta, alpha, sigma_std, sigma_is_std : the human
+    disturbance (DESIGN decision 4). q_weight, r_weight, kappa : Q = q I6, R = r I9 and kappa
+    of eq. (20)."""
 
     scenario: str = "A"
     steps: int = 500
     seed: int = 0
-    planner: PlannerConfig = field(default_factory=PlannerConfig)
     theta_init: tuple = THETA_GIVEN
-    predictor: str = "nominal"
+    dt: float = cost.DT
+    eta: float = human.ETA
+    alpha: tuple = human.ALPHA
+    sigma_std: tuple = human.SIGMA_STD
+    sigma_is_std: bool = True
+    q_weight: float = cost.Q_WEIGHT
+    r_weight: float = 1.0
+    kappa: float = 1.0
 
     def __post_init__(self):
-        if not isinstance(self.steps, int) or self.steps < 1:
+        if not isinstance(self.steps, int) or isinstance(self.steps, bool) or self.steps < 1:
             raise DarcValueError(f"steps: expected an integer >= 1 but found {self.steps!r}")
+        if self.scenario not in SCENARIOS:
+            raise DarcValueError(f"scenario: expected one of {list(SCENARIOS)} but found {self.scenario!r}")
+
+    def disturbance(self) -> Disturbance:
+        return human.disturbance(self.eta, self.alpha, self.sigma_std, self.sigma_is_std)
+
+    def weights(self) -> CostWeights:
+        return CostWeights(Q=self.q_weight * np.eye(NPOSE), R=self.r_weight * np.eye(NU), kappa=self.kappa)
 
 
 class EpisodeResult(NamedTuple):
@@ -80,28 +93,6 @@ class EpisodeResult(NamedTuple):
         }
 
 
-def reference_window(nominal: np.ndarray, observed: np.ndarray, t: int, H: int) -> np.ndarray:
-    """Planner window ``[r(t), r(t) + r~(t+k) - r~(t)]`` for k = 0..H (held past the end).
-
-    nominal : (T+1, 6) r~; observed : (6,) realised r(t) -> (H+1, 6).
-    """
-    idx = np.minimum(np.arange(t, t + H + 1), len(nominal) - 1)
-    win = nominal[idx] - nominal[t] + observed
-    win[:, 3:] = wrap_angle(win[:, 3:])
-    return win
-
-
-def scenario_human(scenario: str, steps: int, pc: PlannerConfig, start_ee: np.ndarray) -> HumanModel:
-    """The human model of an episode: designed path from ``start_ee``, alpha and Sigma of ``pc``."""
-    dist = pc.disturbance()
-    return HumanModel(expected_path(scenario, start_ee, steps + 1, pc.dt), dist.alpha, dist.Sigma)
-
-
-def initial_ee(model: FetchModel, theta_init=THETA_GIVEN) -> np.ndarray:
-    """End-effector pose (inertial) of the initial configuration with the base at the origin."""
-    return model.fk(np.asarray(theta_init, dtype=float))
-
-
 class Simulation:
     """Scenario, realised human path, plant and the running cost of one episode.
 
@@ -109,17 +100,15 @@ class Simulation:
     command for step t (``u`` None: no fresh command, zero velocity) and accounts eq. (20).
     """
 
-    def __init__(self, cfg: EpisodeConfig, model: FetchModel, plant: Plant | None = None):
+    def __init__(self, cfg: SimulationConfig, model: FetchModel, plant: Plant | None = None):
         self.cfg = cfg
         self.model = model
-        pc = cfg.planner
-        self.plant = plant or KinematicPlant(model, dt=pc.dt)
+        self.plant = plant or KinematicPlant(model, dt=cfg.dt)
         theta_init = check_array("theta_init", cfg.theta_init, (NTHETA,))
-        self.human = scenario_human(cfg.scenario, cfg.steps, pc, initial_ee(model, theta_init))
+        self.human = scenario_human(cfg.scenario, cfg.steps, cfg.disturbance(), cfg.dt, initial_ee(model, theta_init))
         self.r = self.human.realise(np.random.default_rng([cfg.seed, 1]))
         self.nominal = self.human.nominal
-        w = pc.weights()
-        self.Q, self.R, self.kappa = w.Q, w.R, pc.kappa
+        self.weights = cfg.weights()
         T = cfg.steps
         self.U = np.zeros((T, NU))
         self.E = np.zeros((T, NPOSE))
@@ -157,7 +146,7 @@ class Simulation:
         e = pose_error(self.state.ee, self.r[t + 1])
         dth = theta_bar - theta
         dth[self.model.limits.continuous] = wrap_angle(dth[self.model.limits.continuous])
-        self.terms[t] = (e @ self.Q @ e, applied @ self.R @ applied, self.kappa * dth @ dth)
+        self.terms[t] = stage_cost(e, applied, dth, self.weights)
         self.C[t] = self.terms[t].sum()
         self.U[t], self.E[t], self.EE[t + 1], self.TH[t + 1] = applied, e, self.state.ee, self.state.theta
         self.saturated += int(self.state.saturated)
@@ -180,31 +169,3 @@ class Simulation:
             self.EE[: n + 1], self.TH[: n + 1], np.asarray(J_best if J_best is not None else np.zeros(n)),
             self.saturated, exceeded, np.asarray(timings if timings is not None else np.zeros(0)), self.missed,
         )
-
-
-def run_episode(cfg: EpisodeConfig, model: FetchModel | None = None, plant: Plant | None = None,
-                planner: Planner | None = None) -> EpisodeResult:
-    """Run one seeded episode in process and return its costs and traces."""
-    model = model or FetchModel()
-    pc = cfg.planner
-    planner = planner or Planner(pc, model=model, seed=cfg.seed)
-    planner.reset(seed=cfg.seed)
-    sim = Simulation(cfg, model, plant)
-    st, r_t = sim.observe()
-    T = cfg.steps
-    from services.predictor.forecast import make_predictor
-
-    predictor = make_predictor(cfg.predictor, nominal=sim.nominal, **({"horizon": pc.H} if cfg.predictor == "nominal" else {}))
-    Jb = np.empty(T)
-    tim = np.empty(T)
-    exceeded = 0
-    for t in range(T):
-        fc = predictor.forecast(sim.r[max(0, t - 31): t + 1], t)
-        idx = np.minimum(np.arange(pc.H), len(fc.poses) - 1)
-        win = np.vstack([r_t[None], fc.poses[idx]])
-        res = planner.plan(st.theta, st.base[:2], win)
-        Jb[t] = res.J_star[res.index]
-        tim[t] = res.timings["total"]
-        exceeded += int(res.exceeds_limits)
-        st, r_t = sim.apply(res.u, res.theta_bar)
-    return sim.result(Jb, exceeded, tim)

@@ -12,8 +12,8 @@ from typing import Protocol
 
 import numpy as np
 
-from services.common.errors import check_array
-from services.common.robot import NTHETA, NU, FetchModel
+from services.domain.errors import check_array
+from services.domain.robot import NTHETA, NU, FetchModel
 
 
 @dataclass(frozen=True)

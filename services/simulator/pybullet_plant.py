@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pybullet as pb
 
-from services.common.robot import ARM_JOINTS, EE_FRAME, FetchModel
+from services.domain.robot import ARM_JOINTS, EE_FRAME, FetchModel
 from services.simulator.plant import KinematicPlant, RobotState
 
 

@@ -22,12 +22,13 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from proto import keys
-from services.common.config import from_file_and_args
-from services.common.robot import FetchModel
-from services.common.service import Service
-from services.common.transport import TransportConfig, add_transport_args, transport_from_args
-from services.planner.core import PlannerConfig
-from services.simulator.episode import THETA_GIVEN, EpisodeConfig, Simulation
+from services.runtime.config import from_file_and_args
+from services.domain.robot import FetchModel
+from services.runtime.service import Service
+from services.runtime.transport import TransportConfig, add_transport_args, transport_from_args
+from services.domain import cost, human
+from services.domain.scenario import THETA_GIVEN
+from services.simulator.episode import Simulation, SimulationConfig
 
 log = logging.getLogger(__name__)
 
@@ -46,8 +47,8 @@ class SimulatorConfig:
     scenario: str = "A"
     steps: int = 500
     seed: int = 0
-    eta: float = PlannerConfig.eta
-    dt: float = PlannerConfig.dt
+    eta: float = human.ETA
+    dt: float = cost.DT
     clock: str = "lockstep"
     rate_hz: float = 0.0
     cmd_timeout: float = 10.0
@@ -58,12 +59,12 @@ class SimulatorConfig:
     rerun: str = ""
     rerun_spawn: bool = False
     start_timeout: float = 60.0
-    q_weight: float = PlannerConfig.q_weight
-    r_weight: float = PlannerConfig.r_weight
-    kappa: float = PlannerConfig.kappa
-    alpha: tuple = PlannerConfig.alpha
-    sigma_std: tuple = PlannerConfig.sigma_std
-    sigma_is_std: bool = PlannerConfig.sigma_is_std
+    q_weight: float = cost.Q_WEIGHT
+    r_weight: float = 1.0
+    kappa: float = 1.0
+    alpha: tuple = human.ALPHA
+    sigma_std: tuple = human.SIGMA_STD
+    sigma_is_std: bool = True
 
     def __post_init__(self):
         if self.clock not in ("lockstep", "realtime"):
@@ -73,11 +74,11 @@ class SimulatorConfig:
         if self.rate_hz < 0:
             raise ValueError(f"rate_hz: expected >= 0 but found {self.rate_hz}")
 
-    def episode(self) -> EpisodeConfig:
-        pc = PlannerConfig(dt=self.dt, tau=self.dt, q_weight=self.q_weight, r_weight=self.r_weight,
-                           kappa=self.kappa, alpha=tuple(self.alpha), sigma_std=tuple(self.sigma_std),
-                           eta=self.eta, sigma_is_std=self.sigma_is_std)
-        return EpisodeConfig(scenario=self.scenario, steps=self.steps, seed=self.seed, planner=pc, theta_init=THETA_GIVEN)
+    def episode(self) -> SimulationConfig:
+        return SimulationConfig(scenario=self.scenario, steps=self.steps, seed=self.seed, theta_init=THETA_GIVEN,
+                                dt=self.dt, eta=self.eta, alpha=tuple(self.alpha), sigma_std=tuple(self.sigma_std),
+                                sigma_is_std=self.sigma_is_std, q_weight=self.q_weight, r_weight=self.r_weight,
+                                kappa=self.kappa)
 
 
 class CommandBox:

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 
-from services.common.robot import FetchModel
+from services.domain.robot import FetchModel
 
 
 def _floats(text: str | None, n: int, default: float = 0.0) -> np.ndarray:

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.common.robot import FetchModel
+from services.domain.robot import FetchModel
 from services.planner.core import PlannerConfig
-from services.simulator.episode import EpisodeConfig, run_episode
+from services.inprocess import EpisodeConfig, run_episode
 
 
 def compare_drift(seeds=range(5), scenarios=("A", "B"), etas=(0.3, 0.6), method="PO-HU", H=4, steps=500) -> dict:

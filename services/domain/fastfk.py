@@ -2,7 +2,7 @@
 
 For filtering hundreds of sampled configurations a Python loop over Pinocchio calls costs
 ~5 us per configuration; this kernel walks the same kinematic chain (joint placements, axes
-and the end-effector frame read from :class:`~services.common.robot.FetchModel`'s Pinocchio
+and the end-effector frame read from :class:`~services.domain.robot.FetchModel`'s Pinocchio
 model, nothing hard-coded) for a whole batch in one call. ``tests/test_sampler_report.py``
 checks it equals ``FetchModel.fk`` to 1e-12.
 """
@@ -14,7 +14,7 @@ import math
 import numpy as np
 from numba import njit
 
-from services.common.robot import NTHETA, FetchModel
+from services.domain.robot import NTHETA, FetchModel
 
 _AXES = {"RX": 0, "RUBX": 0, "RY": 1, "RUBY": 1, "RZ": 2, "RUBZ": 2}
 
@@ -201,7 +201,7 @@ def _dls(theta, target, iters, lam2, Rs, ps, ax, Ree, pee, err_out):  # pragma: 
 
 class FastDLS:
     """Compiled damped least squares onto a pose, same contract as
-    :func:`services.planner.candidates.dls_refine` (equal to it to 1e-9, tested)."""
+    :func:`services.sampler.generators.dls_refine` (equal to it to 1e-9, tested)."""
 
     def __init__(self, model: FetchModel):
         self.chain = chain(model)

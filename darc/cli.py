@@ -16,20 +16,14 @@ import sys
 
 import numpy as np
 
-from services.common.errors import DarcValueError
+from services.domain.errors import DarcValueError
 
 PAPER_GIVEN = {"x": 0.987, "y": 0.201, "z": 1.105, "roll": 1.266, "pitch": -0.046, "yaw": -0.093}
 
 
-def default_drift(predictor: str) -> str:
-    """DESIGN decision 6, by measurement (darc experiment predictor): forecast-as-mean for the
-    LSTM, the paper's alpha-on-top for the nominal path."""
-    return "mean" if predictor == "lstm" else "add"
-
-
 def _cmd_run(args: argparse.Namespace) -> int:
-    from services.planner.core import PlannerConfig
-    from services.simulator.episode import EpisodeConfig, run_episode
+    from services.planner.core import PlannerConfig, default_drift
+    from services.inprocess import EpisodeConfig, run_episode
 
     pc = PlannerConfig(method=args.method, H=args.horizon, q_weight=args.q, eta=args.eta,
                        solver=args.solver, evaluator=args.evaluator,
@@ -61,7 +55,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
               f"p50 {res['p50_ms']:.2f} ms, p99 {res['p99_ms']:.2f} ms")
         return 0 if res.get("ok", True) else 1
     if args.target == "plan-load":
-        from services.planner.load import bench_plan_load
+        from services.bench.plan_load import bench_plan_load
 
         res = bench_plan_load(clients=args.clients, rate=args.rate if args.rate != 100.0 else 1000.0,
                               seconds=args.seconds if args.seconds != 60.0 else 30.0, base_port=args.base_port,
@@ -69,7 +63,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         print(json.dumps(res) if args.json else json.dumps(res, indent=1))
         return 0 if res["mismatched"] == 0 and res["lost"] == 0 and res["errors"] == 0 else 1
     if args.target == "pool":
-        from services.planner.bench import bench_pool
+        from services.bench.planner import bench_pool
 
         res = bench_pool()
         print(json.dumps(res) if args.json else json.dumps(res, indent=1))
@@ -89,7 +83,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         print(json.dumps(res) if args.json else json.dumps(res, indent=1))
         return 0
     if args.target == "planner":
-        from services.planner.bench import bench_planner
+        from services.bench.planner import bench_planner
 
         res = bench_planner(repeats=args.repeats, evaluator=args.evaluator)
         if args.json:
@@ -104,14 +98,14 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 def _cmd_experiment(args: argparse.Namespace) -> int:
     if args.target == "cvae":
-        from services.sampler import report
+        from experiments import cvae_report as report
 
         argv = ["--json"] if args.json else []
         if args.quick:
             argv.append("--quick")
         return report.main(argv)
     if args.target == "predictor":
-        from services.predictor import drift, evaluate
+        from experiments import predictor_drift as drift, predictor_eval as evaluate
 
         res = evaluate.experiment_predictor(seeds=tuple(range(args.seeds)))
         if not args.no_loop:
@@ -128,8 +122,8 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
 
 
 def _cmd_model(args: argparse.Namespace) -> int:
-    from services.common.robot import FetchModel
-    from services.simulator.episode import THETA_GIVEN
+    from services.domain.robot import FetchModel
+    from services.domain.scenario import THETA_GIVEN
 
     m = FetchModel(torso=args.torso)
     s = m.fk(np.array(THETA_GIVEN))
@@ -303,7 +297,7 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.flush()
         os._exit(code)  # native Zenoh threads must not hang interpreter shutdown
     if argv and argv[0] == "certs":  # darc certs [--out DIR]
-        from services.common.certs import main as certs_main
+        from services.runtime.certs import main as certs_main
 
         return certs_main(argv[1:])
     if len(argv) >= 2 and argv[0] == "dataset" and argv[1] == "cvae":  # darc dataset cvae [flags]

@@ -18,8 +18,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.common.errors import DarcValueError, check_array
-from services.planner.riccati import D_DEFAULT
+from services.domain.errors import DarcValueError, check_array
+from services.domain.human import D_DEFAULT, Disturbance
+from services.domain.robot import FetchModel, wrap_angle
 
 SCENARIOS = ("A", "B")
 
@@ -99,3 +100,29 @@ class HumanModel:
         L = V * np.sqrt(np.clip(lam, 0.0, None))  # L L' = Sigma, also for singular Sigma
         w = self.alpha + rng.standard_normal((T, 3)) @ L.T
         return self.nominal + np.cumsum(w, axis=0) @ D_DEFAULT.T
+
+
+#: The paper's Table 1 'Given' configuration, used as the initial pose.
+THETA_GIVEN = (0.0, 0.2, -0.18, -0.5, -0.68, -0.24, 0.95, 2.1)
+
+
+def reference_window(nominal: np.ndarray, observed: np.ndarray, t: int, H: int) -> np.ndarray:
+    """Planner window ``[r(t), r(t) + r~(t+k) - r~(t)]`` for k = 0..H (held past the end).
+
+    nominal : (T+1, 6) r~; observed : (6,) realised r(t) -> (H+1, 6).
+    """
+    idx = np.minimum(np.arange(t, t + H + 1), len(nominal) - 1)
+    win = nominal[idx] - nominal[t] + observed
+    win[:, 3:] = wrap_angle(win[:, 3:])
+    return win
+
+
+def scenario_human(scenario: str, steps: int, dist: Disturbance, dt: float, start_ee: np.ndarray) -> HumanModel:
+    """The human model of an episode: designed path from ``start_ee`` (steps + 1 poses, period
+    ``dt``), alpha and Sigma of ``dist``."""
+    return HumanModel(expected_path(scenario, start_ee, steps + 1, dt), dist.alpha, dist.Sigma)
+
+
+def initial_ee(model: FetchModel, theta_init=THETA_GIVEN) -> np.ndarray:
+    """End-effector pose (inertial) of the initial configuration with the base at the origin."""
+    return model.fk(np.asarray(theta_init, dtype=float))

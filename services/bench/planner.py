@@ -11,21 +11,14 @@ import time
 
 import numpy as np
 
-from services.common.robot import FetchModel
+from services.domain.robot import FetchModel
 from services.planner.core import Planner, PlannerConfig
-from services.planner.candidates import NullSpaceGenerator
-from services.simulator.episode import THETA_GIVEN
+from services.runtime.affinity import pin_one_core
+from services.sampler.generators import NullSpaceGenerator
+from services.domain.scenario import THETA_GIVEN
 
 CANDIDATES = (1, 20, 100)
 HORIZONS = (4, 8, 12, 16, 20, 24)
-
-
-def pin_one_core() -> bool:
-    try:
-        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
-        return True
-    except (AttributeError, OSError):
-        return False
 
 
 def bench_planner(candidates=CANDIDATES, horizons=HORIZONS, repeats: int = 300,

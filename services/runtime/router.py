@@ -1,6 +1,6 @@
 """A Zenoh router for multi-host deployments (``deploy/zenoh/router.json5``).
 
-    python -m services.common.router [--zenoh-config FILE] [--listen ENDPOINT]
+    python -m services.runtime.router [--zenoh-config FILE] [--listen ENDPOINT]
 
 Runs until SIGINT/SIGTERM.
 """
@@ -12,7 +12,7 @@ import logging
 import signal
 import threading
 
-from services.common.transport import TransportConfig
+from services.runtime.transport import TransportConfig
 
 log = logging.getLogger(__name__)
 

@@ -2,7 +2,7 @@
 
 The joint vector of the paper is ``theta = [phi, q2, ..., q8]`` (8,): the base heading
 ``phi`` followed by the seven arm joints. The model is built from our own URDF
-(``services/common/urdf/fetch.urdf``, written from ``shared/fetch_kinematics.md``) with a
+(``services/domain/urdf/fetch.urdf``, written from ``shared/fetch_kinematics.md``) with a
 revolute-z root joint standing for the heading, and reduced by locking the wheels and the
 torso at a configured height.
 
@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from services.common.errors import check_array
+from services.domain.errors import check_array
 
 NTHETA = 8
 """Length of theta = [phi, q2..q8]."""
@@ -54,7 +54,7 @@ DEFAULT_TORSO = 0.0
 
 def default_urdf() -> Path:
     """Path of the shipped URDF."""
-    return Path(str(resources.files("services.common") / "urdf" / "fetch.urdf"))
+    return Path(str(resources.files("services.domain") / "urdf" / "fetch.urdf"))
 
 
 def wrap_angle(a):

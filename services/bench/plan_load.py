@@ -14,10 +14,10 @@ import zenoh
 
 from proto import codec, keys
 from proto.schema import SCHEMA_VERSION
-from services.common.robot import FetchModel
-from services.common.transport import TransportConfig, loopback
+from services.domain.robot import FetchModel
+from services.runtime.transport import TransportConfig, loopback
 from services.launcher import OFFSET, endpoints
-from services.simulator.episode import THETA_GIVEN
+from services.domain.scenario import THETA_GIVEN
 
 
 def bench_plan_load(clients: int = 4, rate: float = 1000.0, seconds: float = 30.0, base_port: int = 7450,

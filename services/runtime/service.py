@@ -28,7 +28,7 @@ import zenoh
 
 from proto import codec, keys
 from proto.schema import SCHEMA_VERSION, ProtoError
-from services.common.transport import TransportConfig
+from services.runtime.transport import TransportConfig
 
 VERSION = "0.1.0"
 log = logging.getLogger(__name__)

@@ -3,7 +3,7 @@ sampler with the null-space stand-in, open loop and in the closed loop.
 
 ``experiment_cvae(out_dir, ...)`` writes ``REPORT.md``, ``results.json`` and ``figures/*.png``
 under ``out_dir`` and returns the results dict; ``main(argv)`` is the command line
-(``darc experiment cvae [--json]``, or ``python -m services.sampler.report``).
+(``darc experiment cvae [--json]``, or ``python -m experiments.cvae_report``).
 
 Definitions used throughout:
 
@@ -26,8 +26,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from services.common.robot import FetchModel, wrap_angle
-from services.planner.candidates import NullSpaceGenerator
+from services.domain.robot import FetchModel, wrap_angle
+from services.sampler.generators import NullSpaceGenerator
 from services.sampler.collision import SelfCollision
 from services.sampler.cvae import load_model
 from services.sampler.sampler import DEFAULT_MODEL, CVAESampler
@@ -256,7 +256,7 @@ def compare_generators(gens: dict, model: FetchModel, configs: np.ndarray, K: in
 
 def closed_loop(gens: dict, model: FetchModel, seeds, steps: int) -> dict:
     from services.planner.core import Planner, PlannerConfig
-    from services.simulator.episode import EpisodeConfig, run_episode
+    from services.inprocess import EpisodeConfig, run_episode
 
     runs = [("NPO-HU", "NPO-HU", None)] + [(f"PO-HU + {name}", "PO-HU", g) for name, g in gens.items()]
     out = {}
@@ -265,8 +265,7 @@ def closed_loop(gens: dict, model: FetchModel, seeds, steps: int) -> dict:
         w = pc.weights()
         per = []
         for s in seeds:
-            kw = {"generator": g} if g is not None else {}
-            pl = Planner(pc, model=model, seed=s, **kw)
+            pl = Planner(pc, model=model, seed=s, generator=g)
             t0 = time.perf_counter()
             r = run_episode(EpisodeConfig(scenario="A", steps=steps, seed=s, planner=pc), model, planner=pl)
             wall = time.perf_counter() - t0
@@ -505,7 +504,7 @@ def experiment_cvae(out_dir="experiments/cvae", trials: int = 100, n_configs: in
         trials, n_configs, loop_seeds, steps = QUICK["trials"], QUICK["n_configs"], QUICK["loop_seeds"], QUICK["steps"]
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    from services.simulator.episode import THETA_GIVEN
+    from services.domain.scenario import THETA_GIVEN
 
     mp = Path(model_path) if model_path is not None else DEFAULT_MODEL
     net = load_model(mp)
@@ -527,7 +526,7 @@ def experiment_cvae(out_dir="experiments/cvae", trials: int = 100, n_configs: in
             "generators": compare_generators(gens, model, configs, 20, coll)}
     cl = closed_loop(gens, model, range(loop_seeds), steps)
 
-    res = {"command": command or "python -m services.sampler.report" + (" --quick" if quick else ""),
+    res = {"command": command or "python -m experiments.cvae_report" + (" --quick" if quick else ""),
            "quick": bool(quick), "out_dir": str(out), "model_path": str(mp), "model": card.get("model", ""),
            "settings": {"trials": trials, "n_configs": n_configs, "loop_seeds": loop_seeds, "steps": steps},
            "table1": t1, "table2": t2, "figures": figs, "comparison": cmp_, "closed_loop": cl,
@@ -558,7 +557,7 @@ def main(argv=None) -> int:
         if getattr(args, name) < 1:
             print(f"--{name.replace('_', '-')}: expected an integer >= 1 but found {getattr(args, name)}", file=sys.stderr)
             return 2
-    cmd = "python -m services.sampler.report " + " ".join(argv if argv is not None else sys.argv[1:])
+    cmd = "python -m experiments.cvae_report " + " ".join(argv if argv is not None else sys.argv[1:])
     res = experiment_cvae(args.out, trials=args.trials, n_configs=args.configs, loop_seeds=args.loop_seeds,
                           steps=args.steps, quick=args.quick, model_path=args.model, command=cmd.strip())
     if args.json:

@@ -24,7 +24,7 @@ from services.predictor.forecast import DEFAULT_MODEL_DIR, LSTMPredictor
 from services.predictor.lstm import N_FUTURE, N_PAST, make_windows
 from services.predictor.paths import designed_path, realised_scenario
 from services.planner.core import PlannerConfig
-from services.simulator.scenario import HumanModel
+from services.domain.scenario import HumanModel
 
 SCENARIOS = ("A", "B")
 ETAS = (0.3, 0.6)
@@ -115,7 +115,7 @@ if __name__ == "__main__":  # pragma: no cover
     import argparse
     import json
 
-    ap = argparse.ArgumentParser(prog="python -m services.predictor.evaluate")
+    ap = argparse.ArgumentParser(prog="python -m experiments.predictor_eval")
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--model-dir", default=str(DEFAULT_MODEL_DIR))
     ap.add_argument("--json", action="store_true")

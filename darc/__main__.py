@@ -1,0 +1,5 @@
+import sys
+
+from darc.cli import main
+
+sys.exit(main())

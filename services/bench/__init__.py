@@ -1,0 +1,2 @@
+"""Benchmarks that compose several services (the planner with generated candidates, plan queries
+against a running planner)."""

@@ -1,0 +1,69 @@
+"""The candidate set Theta of Algorithm 1 and the contract every generator answers.
+
+``generate(theta0, K, rng) -> CandidateSet``: K configurations near ``theta0`` that (nearly)
+keep the current end-effector pose ``f(theta0)``. ``rng`` is an integer seed or a
+``numpy.random.Generator``; the planner passes an integer so a remote sampler can reproduce
+the draw. The generators themselves live in the sampler (``services/sampler/generators.py``).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Protocol
+
+import numpy as np
+
+from services.domain.robot import FetchModel, wrap_angle
+
+
+class CandidateSet(NamedTuple):
+    """theta : (K', 8) candidates (K' <= K; never empty), pose_error : (K',) max-abs pose error
+    of each against f(theta0), fallback : True when no candidate survived and the set holds
+    theta0 alone, note : human-readable summary."""
+
+    theta: np.ndarray
+    pose_error: np.ndarray
+    fallback: bool
+    note: str
+
+
+class CandidateGenerator(Protocol):
+    def generate(self, theta0: np.ndarray, K: int, rng: int | np.random.Generator) -> CandidateSet: ...
+
+
+_FAST_DLS: dict = {}
+
+
+def dls_refine(model: FetchModel, theta: np.ndarray, s_target: np.ndarray, iters: int = 4,
+               damping: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    """Damped least-squares steps moving each theta onto the pose ``s_target``.
+
+    theta : (N, 8), s_target : (6,) -> (theta : (N, 8), pose error : (N, 6) after the last step).
+    ``dtheta = J' (J J' + damping^2 I)^-1 (s_target - f(theta))`` with wrapped orientation.
+    Runs the compiled :class:`~services.domain.fastfk.FastDLS` on the model's chain; equal to
+    :func:`dls_refine_reference` (Pinocchio per step) to 1e-9 (tested).
+    """
+    from services.domain.fastfk import FastDLS
+
+    fast = _FAST_DLS.get(id(model))
+    if fast is None:
+        fast = _FAST_DLS[id(model)] = FastDLS(model)
+    return fast(theta, s_target, iters=iters, damping=damping)
+
+
+def dls_refine_reference(model: FetchModel, theta: np.ndarray, s_target: np.ndarray, iters: int = 4,
+                         damping: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`dls_refine` with Pinocchio's frame Jacobians at every step (the reference)."""
+    th = np.array(theta, dtype=float)
+    lam2 = damping**2 * np.eye(6)
+    for _ in range(iters):
+        s, J = model.fk_jacobian(th)
+        err = s_target - s
+        err[:, 3:] = wrap_angle(err[:, 3:])
+        JJt = J @ J.transpose(0, 2, 1) + lam2
+        th += np.einsum("nji,nj->ni", J, np.linalg.solve(JJt, err[:, :, None])[:, :, 0])
+    s = model.fk(th)
+    err = s - s_target
+    err[:, 3:] = wrap_angle(err[:, 3:])
+    return th, err
+
+

@@ -1,0 +1,1 @@
+"""Shared runtime: Zenoh sessions, the service base, transport and certificates, the router, config loading."""
