@@ -1,17 +1,22 @@
-"""``darc`` command line: one entry point, one subcommand per job.
+"""``darc`` command line: one entry point, one real subparser per job.
 
     darc up --scenario A --method PO-HU --steps 500       the services as processes over Zenoh, one episode
-    darc simulator|planner|sampler|predictor [flags]      one service
+    darc simulator|planner|sampler|predictor|bridge|viz   one service (--config FILE, flags override it)
     darc run --scenario A --method PO-HU --steps 500      one closed-loop episode (in process)
     darc bench planner --json                             candidate-evaluation timings
     darc model info                                       f(theta) of the paper's 'Given' pose
+
+Every subcommand's flags come from the module that runs it (``add_args``); only the chosen
+subcommand's module is imported, so ``darc --help`` stays fast.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import logging
+import os
 import sys
 
 import numpy as np
@@ -20,10 +25,70 @@ from services.domain.errors import DarcValueError
 
 PAPER_GIVEN = {"x": 0.987, "y": 0.201, "z": 1.105, "roll": 1.266, "pitch": -0.046, "yaw": -0.093}
 
+SERVICES = {
+    "simulator": ("services.simulator.service", "the simulator service: scenario, human model, plant; closes the loop"),
+    "planner": ("services.planner.service", "the planner service: Algorithm 1 over Zenoh, and the plan queryable"),
+    "sampler": ("services.sampler.service", "the sampler service: CVAE candidate sets on a queryable"),
+    "predictor": ("services.predictor.service", "the predictor service: forecasts of the human's next poses"),
+    "bridge": ("services.bridge.service", "the ROS 2 bridge (rmw_zenoh) in the simulator's place: a real robot"),
+    "viz": ("services.viz.service", "the Rerun viewer service: records or streams an episode"),
+}
+"""``darc <service>``: module with ``add_args(parser)`` and ``run(args, parser)``."""
 
-def _cmd_run(args: argparse.Namespace) -> int:
-    from services.planner.core import PlannerConfig, default_drift
+TOOLS = {
+    "router": ("services.runtime.router", "a Zenoh router for multi-host deployments"),
+    "certs": ("services.runtime.certs", "test CA + per-identity certificates for the secure profile (deploy/secure/)"),
+    "worker": ("experiments.worker", "experiment worker: runs episodes sent over Zenoh"),
+}
+"""``darc <tool>``: module with ``add_args(parser)`` and ``run(args)``."""
+
+NESTED = {
+    "train": ("retrain a shipped model (commands in models/*/card.json)",
+              {"cvae": ("services.sampler.train", "train the CVAE sampler (Section 5.1)"),
+               "lstm": ("services.predictor.train", "train the forecasting LSTM")}),
+    "dataset": ("training data sets (DESIGN decision 7)",
+                {"cvae": ("services.sampler.dataset", "CVAE training triples (theta0, theta, s) to an .npz")}),
+    "experiment": ("regenerate the paper's evaluations",
+                   {"table3": ("experiments.table3", "Tables 3-5, Figures 5-6 (paired trials, claims)"),
+                    "cvae": ("experiments.cvae_report", "Tables 1-2, Figure 4 (experiments/cvae/)"),
+                    "predictor": ("darc.cli", "LSTM accuracy vs baselines, and the drift comparison")}),
+}
+"""``darc <group> <target>``: module with ``add_args`` and ``run``."""
+
+
+class Parser(argparse.ArgumentParser):
+    """One line for a usage error: what was wrong, and where the help is."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
+# ---------------------------------------------------------------------------- in-process commands
+def add_run_args(r: argparse.ArgumentParser) -> None:
+    from services.planner.core import METHODS
+    from services.predictor.forecast import BACKENDS
+    from services.sampler.generators import GENERATORS
+
+    r.add_argument("--scenario", choices=("A", "B"), default="A", help="trajectory (default A)")
+    r.add_argument("--method", choices=tuple(METHODS), default="PO-HU", help="Table 3 method (default PO-HU)")
+    r.add_argument("--steps", type=int, default=500, help="control steps T (default 500)")
+    r.add_argument("--seed", type=int, default=0, help="episode seed (default 0)")
+    r.add_argument("--eta", type=float, default=0.3, help="disturbance strength (default 0.3)")
+    r.add_argument("--horizon", "-H", type=int, default=8, help="planning horizon H (default 8)")
+    r.add_argument("--q", type=float, default=1500.0, help="Q = q I6 (default 1500)")
+    r.add_argument("--solver", choices=("closed_form", "qp"), default="closed_form", help="control law (default closed_form)")
+    r.add_argument("--evaluator", choices=("compiled", "numpy"), default="compiled", help="Riccati evaluator")
+    r.add_argument("--predictor", choices=BACKENDS, default="nominal",
+                   help="reference source: nominal (N experiments) or lstm (P experiments)")
+    r.add_argument("--drift", choices=("add", "mean"), default=None,
+                   help="DESIGN decision 6; default: 'mean' with the LSTM (measured better), 'add' otherwise")
+    r.add_argument("--generator", choices=GENERATORS, default="cvae", help="candidates of the PO methods")
+    r.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+
+
+def cmd_run(args: argparse.Namespace) -> int:
     from services.inprocess import EpisodeConfig, run_episode
+    from services.planner.core import PlannerConfig, default_drift
 
     pc = PlannerConfig(method=args.method, H=args.horizon, q_weight=args.q, eta=args.eta,
                        solver=args.solver, evaluator=args.evaluator,
@@ -34,212 +99,81 @@ def _cmd_run(args: argparse.Namespace) -> int:
            "H": args.horizon, "Q": f"{args.q} I6", **res.summary()}
     if args.json:
         print(json.dumps(out))
-    else:
-        print(f"scenario {args.scenario}_{'N' if args.predictor == 'nominal' else 'P'}  method {args.method}  seed {args.seed}  eta {args.eta}  "
-              f"H {args.horizon}  Q {args.q:g} I6  steps {out['steps']}")
-        print(f"total cost C_total (eq. 20): {out['total_cost']:.2f}")
-        print(f"mean tracking error: {out['tracking_error_m'] * 1000:.2f} mm")
-        print(f"plan time per step: p50 {out['plan_p50_ms']:.3f} ms, p99 {out['plan_p99_ms']:.3f} ms; "
-              f"commands clipped by the plant's limits: {out['saturated_steps']} steps")
+        return 0
+    print(f"scenario {args.scenario}_{'N' if args.predictor == 'nominal' else 'P'}  method {args.method}  "
+          f"seed {args.seed}  eta {args.eta}  H {args.horizon}  Q {args.q:g} I6  steps {out['steps']}")
+    print(f"total cost C_total (eq. 20): {out['total_cost']:.2f}")
+    print(f"mean tracking error: {out['tracking_error_m'] * 1000:.2f} mm")
+    print(f"plan time per step: p50 {out['plan_p50_ms']:.3f} ms, p99 {out['plan_p99_ms']:.3f} ms; "
+          f"commands clipped by the plant's limits: {out['saturated_steps']} steps")
     return 0
 
 
-def _cmd_bench(args: argparse.Namespace) -> int:
-    if args.target == "loop":
-        from services.launcher import bench_loop
+def add_args(p: argparse.ArgumentParser) -> None:
+    """``darc experiment predictor``'s flags (this module runs it)."""
+    p.add_argument("--json", action="store_true", help="print the results as one JSON object")
+    p.add_argument("--seeds", type=int, default=10, help="seeds of realised A/B paths (default 10)")
+    p.add_argument("--loop-seeds", type=int, default=5, help="closed-loop seeds for the drift comparison (default 5)")
+    p.add_argument("--steps", type=int, default=500, help="episode length of the drift comparison (default 500)")
+    p.add_argument("--no-loop", action="store_true", help="skip the closed-loop drift comparison")
 
-        res = bench_loop(rate=args.rate, seconds=args.seconds, method=args.method, base_port=args.base_port,
-                         generator=args.generator, backend=args.backend, speculate=not args.no_speculate)
-        print(json.dumps(res) if args.json else
-              f"{res['rate_hz']:g} Hz, {res['steps']} steps: missed {res['missed']}, state->command "
-              f"p50 {res['p50_ms']:.2f} ms, p99 {res['p99_ms']:.2f} ms")
-        return 0 if res.get("ok", True) else 1
-    if args.target == "plan-load":
-        from services.bench.plan_load import bench_plan_load
 
-        res = bench_plan_load(clients=args.clients, rate=args.rate if args.rate != 100.0 else 1000.0,
-                              seconds=args.seconds if args.seconds != 60.0 else 30.0, base_port=args.base_port,
-                              workers=args.workers, pool=args.pool)
-        print(json.dumps(res) if args.json else json.dumps(res, indent=1))
-        return 0 if res["mismatched"] == 0 and res["lost"] == 0 and res["errors"] == 0 else 1
-    if args.target == "pool":
-        from services.bench.planner import bench_pool
+def run(args: argparse.Namespace) -> int:
+    """``darc experiment predictor``: LSTM accuracy vs baselines, and DESIGN decision 6."""
+    from experiments import predictor_drift as drift, predictor_eval as evaluate
 
-        res = bench_pool()
-        print(json.dumps(res) if args.json else json.dumps(res, indent=1))
+    res = evaluate.experiment_predictor(seeds=tuple(range(args.seeds)))
+    if not args.no_loop:
+        res["drift_closed_loop"] = drift.compare_drift(seeds=range(args.loop_seeds), steps=args.steps)
+    if args.json:
+        res.pop("markdown", None)
+        print(json.dumps(res, default=float))
         return 0
-    if args.target == "sampler":
-        from services.sampler.bench import bench_sampler
-
-        res = bench_sampler(repeats=args.repeats)
-        print(json.dumps(res) if args.json else "\n".join(
-            f"samples {r['samples']:>4} refine {r['refine']!s:>5} collision {r['self_collision']!s:>5}: "
-            f"p50 {r['p50_ms']:.3f} ms, p99 {r['p99_ms']:.3f} ms, pose RMSE {r['pose_rmse']:.2e}" for r in res["results"]))
-        return 0
-    if args.target == "predictor":
-        from services.predictor.bench import bench_predictor
-
-        res = bench_predictor(repeats=args.repeats)
-        print(json.dumps(res) if args.json else json.dumps(res, indent=1))
-        return 0
-    if args.target == "planner":
-        from services.bench.planner import bench_planner
-
-        res = bench_planner(repeats=args.repeats, evaluator=args.evaluator)
-        if args.json:
-            print(json.dumps(res))
-        else:
-            print(f"evaluator {res['evaluator']}, {res['repeats']} repeats, one core: {res['pinned_one_core']}")
-            print(f"{'N':>5} {'H':>4} {'p50 ms':>9} {'p99 ms':>9}")
-            for r in res["results"]:
-                print(f"{r['candidates']:>5} {r['horizon']:>4} {r['p50_ms']:>9.4f} {r['p99_ms']:>9.4f}")
+    print(evaluate.render_markdown(res))
+    if "drift_closed_loop" in res:
+        print()
+        print(drift.render_markdown(res["drift_closed_loop"]))
     return 0
 
 
-def _cmd_experiment(args: argparse.Namespace) -> int:
-    if args.target == "cvae":
-        from experiments import cvae_report as report
-
-        argv = ["--json"] if args.json else []
-        if args.quick:
-            argv.append("--quick")
-        return report.main(argv)
-    if args.target == "predictor":
-        from experiments import predictor_drift as drift, predictor_eval as evaluate
-
-        res = evaluate.experiment_predictor(seeds=tuple(range(args.seeds)))
-        if not args.no_loop:
-            res["drift_closed_loop"] = drift.compare_drift(seeds=range(args.loop_seeds), steps=args.steps)
-        if args.json:
-            res.pop("markdown", None)
-            print(json.dumps(res, default=float))
-        else:
-            print(evaluate.render_markdown(res))
-            if "drift_closed_loop" in res:
-                print()
-                print(drift.render_markdown(res["drift_closed_loop"]))
-    return 0
+def add_model_args(m: argparse.ArgumentParser) -> None:
+    m.add_argument("what", choices=("info",), help="info: f(theta) of the paper's 'Given' pose beside the paper's")
+    m.add_argument("--torso", type=float, default=0.0, help="torso height (m; default 0)")
+    m.add_argument("--json", action="store_true", help="print as one JSON object")
 
 
-def _cmd_model(args: argparse.Namespace) -> int:
+def cmd_model(args: argparse.Namespace) -> int:
     from services.domain.robot import FetchModel
     from services.domain.scenario import THETA_GIVEN
 
-    m = FetchModel(torso=args.torso)
-    s = m.fk(np.array(THETA_GIVEN))
+    s = FetchModel(torso=args.torso).fk(np.array(THETA_GIVEN))
     ours = dict(zip(PAPER_GIVEN, (float(v) for v in s)))
     if args.json:
         print(json.dumps({"theta": THETA_GIVEN, "torso": args.torso, "ours": ours, "paper": PAPER_GIVEN}))
-    else:
-        print(f"f(theta) for the paper's Table 1 'Given' theta = {list(THETA_GIVEN)}, torso {args.torso} m")
-        print(f"{'':>6} {'ours':>9} {'paper':>9}")
-        for k in PAPER_GIVEN:
-            print(f"{k:>6} {ours[k]:>9.4f} {PAPER_GIVEN[k]:>9.3f}")
+        return 0
+    print(f"f(theta) for the paper's Table 1 'Given' theta = {list(THETA_GIVEN)}, torso {args.torso} m")
+    print(f"{'':>6} {'ours':>9} {'paper':>9}")
+    for k in PAPER_GIVEN:
+        print(f"{k:>6} {ours[k]:>9.4f} {PAPER_GIVEN[k]:>9.3f}")
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="darc", description="DARC: disturbance-aware redundant control")
-    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    sub = p.add_subparsers(dest="command", required=True)
-
-    r = sub.add_parser("run", help="one closed-loop episode in process")
-    r.add_argument("--scenario", choices=("A", "B"), default="A")
-    r.add_argument("--method", default="PO-HU", help="PO-HU, PO-HU-1, pPO-HU, NPO-HU, PO-NHU, NPO-NHU")
-    r.add_argument("--steps", type=int, default=500)
-    r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--eta", type=float, default=0.3, help="disturbance strength")
-    r.add_argument("--horizon", "-H", type=int, default=8)
-    r.add_argument("--q", type=float, default=1500.0, help="Q = q I6")
-    r.add_argument("--solver", choices=("closed_form", "qp"), default="closed_form")
-    r.add_argument("--evaluator", choices=("compiled", "numpy"), default="compiled")
-    r.add_argument("--predictor", choices=("nominal", "lstm", "constant_velocity", "hold"), default="nominal",
-                   help="reference source: nominal (N experiments) or lstm (P experiments)")
-    r.add_argument("--drift", choices=("add", "mean"), default=None,
-                   help="DESIGN decision 6; default: 'mean' with the LSTM (measured better), 'add' otherwise")
-    r.add_argument("--generator", choices=("cvae", "cvae-raw", "nullspace"), default="cvae",
-                   help="candidates of the PO methods")
-    r.add_argument("--json", action="store_true")
-    r.set_defaults(func=_cmd_run)
-
-    b = sub.add_parser("bench", help="benchmarks")
-    b.add_argument("target", choices=("planner", "loop", "pool", "predictor", "sampler", "plan-load"))
-    b.add_argument("--clients", type=int, default=4, help="plan-load: concurrent clients")
-    b.add_argument("--workers", type=int, default=1, help="plan-load: planner queryable workers")
-    b.add_argument("--pool", choices=("thread", "process"), default="thread", help="plan-load: planner pool kind")
-    b.add_argument("--rate", type=float, default=100.0, help="loop: realtime rate (Hz); plan-load: total queries/s (default 1000)")
-    b.add_argument("--seconds", type=float, default=60.0, help="loop: duration (plan-load default 30)")
-    b.add_argument("--method", default="PO-HU", help="loop: planner method")
-    b.add_argument("--generator", default="cvae", help="loop: sampler generator")
-    b.add_argument("--backend", default="nominal", help="loop: predictor backend (nominal, lstm, ...)")
-    b.add_argument("--no-speculate", action="store_true", help="loop: planner without the speculative candidate draw")
-    b.add_argument("--base-port", type=int, default=7450)
-    b.add_argument("--json", action="store_true")
-    b.add_argument("--repeats", type=int, default=300)
-    b.add_argument("--evaluator", choices=("compiled", "numpy"), default="compiled")
-    b.set_defaults(func=_cmd_bench)
-
-    e = sub.add_parser("experiment", help="regenerate the paper's evaluations")
-    e.add_argument("target", choices=("predictor", "cvae", "table3"),
-                   help="table3: darc experiment table3 --help (Tables 3-5, Figures 5-6)")
-    e.add_argument("--quick", action="store_true", help="cvae: a small run (for tests)")
-    e.add_argument("--json", action="store_true")
-    e.add_argument("--seeds", type=int, default=10, help="predictor: seeds of realised A/B paths")
-    e.add_argument("--loop-seeds", type=int, default=5, help="predictor: closed-loop seeds for the drift comparison")
-    e.add_argument("--steps", type=int, default=500)
-    e.add_argument("--no-loop", action="store_true", help="predictor: skip the closed-loop drift comparison")
-    e.set_defaults(func=_cmd_experiment)
-
-    from services.launcher import add_args as add_up_args
-
-    u = sub.add_parser("up", help="start every service as its own process and run one episode")
-    add_up_args(u)
-    u.set_defaults(func=_cmd_up)
-    for name in SERVICE_MAINS:
-        sub.add_parser(name, help=f"run the {name} service (darc {name} --help)", add_help=False)
-    sub.add_parser("worker", help="experiment worker over Zenoh (darc worker --connect HOST:PORT)", add_help=False)
-    sub.add_parser("certs", help="darc certs --out DIR: test CA + certificates for the secure profile", add_help=False)
-    sub.add_parser("dataset", help="darc dataset cvae --samples N --seed S --out FILE.npz (DESIGN decision 7)",
-                   add_help=False)
-    sub.add_parser("train", help="retrain a shipped model: darc train cvae|lstm [flags] (see models/*/card.json)",
-                   add_help=False)
-
-    q = sub.add_parser("plan", help="ask the running planner for a plan (JSON in, JSON out)")
-    q.add_argument("--json", required=True, help="plan_request as a JSON object, e.g. '{\"theta0\": [...], \"base\": [0,0,0]}'")
-    q.add_argument("--robot", default="fetch")
+# ---------------------------------------------------------------------------- tools over Zenoh
+def add_client_args(q: argparse.ArgumentParser, timeout: float) -> None:
+    q.add_argument("--robot", default="fetch", help="robot key prefix (default fetch)")
     q.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                    help="endpoint to connect to (default: every service of the embedded mesh on loopback)")
-    q.add_argument("--timeout", type=float, default=3.0)
+    q.add_argument("--timeout", type=float, default=timeout, help=f"seconds to wait for replies (default {timeout:g})")
     q.add_argument("--secure", default=None, metavar="CERTS_DIR", help="secure profile (client identity)")
-    q.set_defaults(func=_cmd_plan)
-
-    h = sub.add_parser("health", help="health of the running services")
-    h.add_argument("services", nargs="*")
-    h.add_argument("--robot", default="fetch")
-    h.add_argument("--connect", action="append", default=None, metavar="ENDPOINT")
-    h.add_argument("--timeout", type=float, default=2.0)
-    h.add_argument("--secure", default=None, metavar="CERTS_DIR", help="secure profile (client identity)")
-    h.set_defaults(func=_cmd_health)
-
-    m = sub.add_parser("model", help="robot model facts")
-    m.add_argument("what", choices=("info",))
-    m.add_argument("--torso", type=float, default=0.0)
-    m.add_argument("--json", action="store_true")
-    m.set_defaults(func=_cmd_model)
-    return p
 
 
-TRAIN_MAINS = {"cvae": "services.sampler.train", "lstm": "services.predictor.train"}
-
-SERVICE_MAINS = {
-    "simulator": "services.simulator.service",
-    "planner": "services.planner.service",
-    "sampler": "services.sampler.service",
-    "predictor": "services.predictor.service",
-}
+def add_plan_args(q: argparse.ArgumentParser) -> None:
+    q.add_argument("--json", required=True, metavar="REQUEST",
+                   help="plan_request as a JSON object, e.g. '{\"theta0\": [...], \"base\": [0,0,0]}' (proto/README.md)")
+    add_client_args(q, 3.0)
 
 
-def _cmd_plan(args: argparse.Namespace) -> int:
+def cmd_plan(args: argparse.Namespace) -> int:
     from services.client import PlanError, PlannerClient
 
     with PlannerClient(robot=args.robot, connect=args.connect, timeout=args.timeout, secure=args.secure) as c:
@@ -252,7 +186,12 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     return 0 if reply.get("kind") == "plan_reply" else 1
 
 
-def _cmd_health(args: argparse.Namespace) -> int:
+def add_health_args(h: argparse.ArgumentParser) -> None:
+    h.add_argument("services", nargs="*", help="services to ask (default: every one whose liveliness token is up)")
+    add_client_args(h, 2.0)
+
+
+def cmd_health(args: argparse.Namespace) -> int:
     from services.client import PlanError, PlannerClient
 
     out = {}
@@ -262,56 +201,180 @@ def _cmd_health(args: argparse.Namespace) -> int:
                 out[name] = c.health(name)
             except (PlanError, ValueError) as exc:
                 out[name] = {"error": str(exc)}
+        where = ", ".join(c.endpoints)
     print(json.dumps(out))
+    if not out:
+        print(f"darc health: no service answered (robot {args.robot!r}; looked at {where}); "
+              "start them (darc up) or point --connect at them", file=sys.stderr)
+        return 1
     return 0 if all("error" not in v for v in out.values()) else 1
 
 
-def _cmd_up(args: argparse.Namespace) -> int:
-    from services.launcher import run
+# ---------------------------------------------------------------------------- benchmarks
+def _bench_loop(args) -> int:
+    from services.launcher import bench_loop
 
-    return run(args)
+    res = bench_loop(rate=args.rate, seconds=args.seconds, method=args.method, base_port=args.base_port,
+                     generator=args.generator, backend=args.backend, speculate=not args.no_speculate)
+    print(json.dumps(res) if args.json else
+          f"{res['rate_hz']:g} Hz, {res['steps']} steps: missed {res['missed']}, state->command "
+          f"p50 {res['p50_ms']:.2f} ms, p99 {res['p99_ms']:.2f} ms")
+    return 0 if res.get("ok", True) else 1
+
+
+def _bench_plan_load(args) -> int:
+    from services.bench.plan_load import bench_plan_load
+
+    res = bench_plan_load(clients=args.clients, rate=args.rate, seconds=args.seconds, base_port=args.base_port,
+                          workers=args.workers, pool=args.pool)
+    print(json.dumps(res) if args.json else json.dumps(res, indent=1))
+    return 0 if res["mismatched"] == 0 and res["lost"] == 0 and res["errors"] == 0 else 1
+
+
+def _bench_planner(args) -> int:
+    from services.bench.planner import bench_planner
+
+    res = bench_planner(repeats=args.repeats, evaluator=args.evaluator)
+    if args.json:
+        print(json.dumps(res))
+        return 0
+    print(f"evaluator {res['evaluator']}, {res['repeats']} repeats, one core: {res['pinned_one_core']}")
+    print(f"{'N':>5} {'H':>4} {'p50 ms':>9} {'p99 ms':>9}")
+    for r in res["results"]:
+        print(f"{r['candidates']:>5} {r['horizon']:>4} {r['p50_ms']:>9.4f} {r['p99_ms']:>9.4f}")
+    return 0
+
+
+def _bench_sampler(args) -> int:
+    from services.sampler.bench import bench_sampler
+
+    res = bench_sampler(repeats=args.repeats)
+    print(json.dumps(res) if args.json else "\n".join(
+        f"samples {r['samples']:>4} refine {r['refine']!s:>5} collision {r['self_collision']!s:>5}: "
+        f"p50 {r['p50_ms']:.3f} ms, p99 {r['p99_ms']:.3f} ms, pose RMSE {r['pose_rmse']:.2e}" for r in res["results"]))
+    return 0
+
+
+def _bench_json(module: str, fn: str, **kw):
+    def run_(args) -> int:
+        res = getattr(importlib.import_module(module), fn)(**{k: getattr(args, k) for k in kw})
+        print(json.dumps(res) if args.json else json.dumps(res, indent=1))
+        return 0
+
+    return run_
+
+
+def add_bench_args(b: argparse.ArgumentParser) -> None:
+    sub = b.add_subparsers(dest="target", required=True, metavar="TARGET")
+    pl = sub.add_parser("planner", help="evaluating a candidate set (Table 5 grid, one core)")
+    pl.add_argument("--repeats", type=int, default=300, help="plans per cell (default 300)")
+    pl.add_argument("--evaluator", choices=("compiled", "numpy"), default="compiled", help="Riccati evaluator")
+    pl.set_defaults(func=_bench_planner)
+    sa = sub.add_parser("sampler", help="CVAE draw, filter, collision check and refinement")
+    sa.add_argument("--repeats", type=int, default=300, help="draws per variant (default 300)")
+    sa.set_defaults(func=_bench_sampler)
+    pr = sub.add_parser("predictor", help="LSTM forecast (numpy and torch)")
+    pr.add_argument("--repeats", type=int, default=300, help="forecasts (default 300)")
+    pr.set_defaults(func=_bench_json("services.predictor.bench", "bench_predictor", repeats=1))
+    po = sub.add_parser("pool", help="plan pool kinds (thread, process)")
+    po.set_defaults(func=_bench_json("services.bench.planner", "bench_pool"))
+    lo = sub.add_parser("loop", help="all services as processes, realtime: state -> command latency, missed steps")
+    lo.add_argument("--rate", type=float, default=100.0, help="realtime rate in Hz (default 100)")
+    lo.add_argument("--seconds", type=float, default=60.0, help="duration (default 60)")
+    lo.add_argument("--method", default="PO-HU", help="planner method (default PO-HU)")
+    lo.add_argument("--generator", default="cvae", help="sampler generator (default cvae)")
+    lo.add_argument("--backend", default="nominal", help="predictor backend (default nominal)")
+    lo.add_argument("--no-speculate", action="store_true", help="planner without the speculative candidate draw")
+    lo.add_argument("--base-port", type=int, default=7450, help="mesh base port (default 7450)")
+    lo.set_defaults(func=_bench_loop)
+    ld = sub.add_parser("plan-load", help="concurrent clients querying the plan queryable at a fixed total rate")
+    ld.add_argument("--clients", type=int, default=4, help="concurrent clients (default 4)")
+    ld.add_argument("--rate", type=float, default=1000.0, help="total queries/s (default 1000)")
+    ld.add_argument("--seconds", type=float, default=30.0, help="duration (default 30)")
+    ld.add_argument("--workers", type=int, default=1, help="planner queryable workers (default 1)")
+    ld.add_argument("--pool", choices=("thread", "process"), default="thread", help="planner pool kind")
+    ld.add_argument("--base-port", type=int, default=7450, help="mesh base port (default 7450)")
+    ld.set_defaults(func=_bench_plan_load)
+    for sp in (pl, sa, pr, po, lo, ld):
+        sp.add_argument("--json", action="store_true", help="print the results as one JSON object")
+
+
+# ---------------------------------------------------------------------------- the parser
+def _mount(sub, name: str, help_: str, chosen: bool, add=None, func=None) -> argparse.ArgumentParser:
+    """A subparser; its flags are added only when it is the chosen command (lazy imports)."""
+    sp = sub.add_parser(name, help=help_, description=help_)
+    if chosen and add is not None:
+        add(sp)
+    if func is not None:
+        sp.set_defaults(func=func)
+    return sp
+
+
+def _mount_module(sub, name: str, module: str, help_: str, chosen: bool, service: bool = False):
+    sp = sub.add_parser(name, help=help_, description=help_)
+    if chosen:
+        mod = importlib.import_module(module)
+        mod.add_args(sp)
+        sp.set_defaults(func=(lambda a, m=mod, p=sp: m.run(a, p)) if service else mod.run,
+                        _service=service)
+    return sp
+
+
+def _mount_nested(sub, group: str, help_: str, targets: dict, chosen) -> None:
+    g = sub.add_parser(group, help=help_, description=help_)
+    gs = g.add_subparsers(dest="target", required=True, metavar="TARGET")
+    for t, (module, h) in targets.items():
+        _mount_module(gs, t, module, h, chosen(group, t))
+
+
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The whole ``darc`` parser; ``argv`` (the command line) decides which modules are imported
+    to add their flags (all of them when None, e.g. for documentation)."""
+    argv = list(argv) if argv is not None else None
+    chosen = (lambda name: True) if argv is None else (lambda name: bool(argv) and argv[0] == name)
+    chosen2 = (lambda g, t: True) if argv is None else (lambda g, t: argv[:2] == [g, t])
+    p = Parser(prog="darc", description="DARC: disturbance-aware redundant control (Fetch co-transportation)")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    from_launcher = lambda sp: importlib.import_module("services.launcher").add_args(sp)  # noqa: E731
+    _mount(sub, "up", "start every service as its own process and run one episode", chosen("up"), from_launcher,
+           lambda a: importlib.import_module("services.launcher").run(a))
+    for name, (module, h) in SERVICES.items():
+        _mount_module(sub, name, module, h, chosen(name), service=True)
+    _mount(sub, "run", "one closed-loop episode in process (library only, no Zenoh)", chosen("run"), add_run_args, cmd_run)
+    _mount(sub, "plan", "ask the running planner for a plan (JSON in, JSON out)", chosen("plan"), add_plan_args, cmd_plan)
+    _mount(sub, "health", "health of the running services", chosen("health"), add_health_args, cmd_health)
+    _mount(sub, "model", "robot model facts", chosen("model"), add_model_args, cmd_model)
+    _mount(sub, "bench", "benchmarks (timings; tests never assert them)", chosen("bench"), add_bench_args)
+    for name, (module, h) in TOOLS.items():
+        _mount_module(sub, name, module, h, chosen(name))
+    for group, (h, targets) in NESTED.items():
+        _mount_nested(sub, group, h, targets, chosen2)
+    return p
+
+
+def _exit_service(code: int) -> None:
+    """Services end with os._exit: native threads (Zenoh, torch, BLAS) must not hang shutdown."""
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    import importlib
-
-    if argv and argv[0] in SERVICE_MAINS:  # darc <service> [flags]: the service's own parser
-        return importlib.import_module(SERVICE_MAINS[argv[0]]).main(argv[1:])
-    if len(argv) >= 2 and argv[0] == "train" and argv[1] in TRAIN_MAINS:  # darc train cvae|lstm [flags]
-        importlib.import_module(TRAIN_MAINS[argv[1]]).train_main(argv[2:])
-        return 0
-    if len(argv) >= 2 and argv[0] == "experiment" and argv[1] == "table3":  # darc experiment table3 [flags]
-        from experiments.table3 import main as table3_main
-
-        return table3_main(argv[2:])
-    if argv and argv[0] == "worker":  # darc worker [--connect EP]: takes experiment episodes over Zenoh
-        import logging as _logging
-        import os
-
-        from experiments.worker import main as worker_main
-
-        code = worker_main(argv[1:])
-        _logging.shutdown()
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(code)  # native Zenoh threads must not hang interpreter shutdown
-    if argv and argv[0] == "certs":  # darc certs [--out DIR]
-        from services.runtime.certs import main as certs_main
-
-        return certs_main(argv[1:])
-    if len(argv) >= 2 and argv[0] == "dataset" and argv[1] == "cvae":  # darc dataset cvae [flags]
-        from services.sampler.dataset import main as dataset_main
-
-        return dataset_main(argv[2:])
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    args = build_parser(argv).parse_args(argv)
+    if not getattr(args, "_service", False):
+        logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
+                            format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
-        return args.func(args)
+        code = args.func(args)
     except DarcValueError as exc:
-        print(f"darc: error: {exc}", file=sys.stderr)
+        print(f"darc {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    if getattr(args, "_service", False):
+        _exit_service(int(code or 0))
+    return int(code or 0)
 
 
 if __name__ == "__main__":

@@ -1,9 +1,9 @@
-"""Paired significance tests without scipy (not installed in the venv).
+"""Paired significance tests shared by the reports.
 
-:func:`paired_t` is Student's paired t-test, two-sided, with the t distribution's tail from the
-regularised incomplete beta function (Lentz continued fraction, as in Numerical Recipes
-``betacf``): ``P(|T| > t) = I_{df/(df+t^2)}(df/2, 1/2)``. :func:`sign_flip` is the exact (n <= 16)
-or Monte Carlo sign-flip permutation test of the mean paired difference.
+:func:`paired_t` is Student's paired t-test, two-sided (``scipy.stats.ttest_rel``), with the
+degenerate cases the reports meet decided here rather than left to scipy's ``nan``: identical
+runs (all differences zero) give p = 1. :func:`sign_flip` is the exact (n <= 16) or Monte Carlo
+sign-flip permutation test of the mean paired difference.
 """
 
 from __future__ import annotations
@@ -11,59 +11,28 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
-
-def _betacf(a: float, b: float, x: float, itmax: int = 400, eps: float = 1e-15) -> float:
-    tiny = 1e-300
-    qab, qap, qam = a + b, a + 1.0, a - 1.0
-    c, d = 1.0, 1.0 - qab * x / qap
-    d = 1.0 / (d if abs(d) > tiny else tiny)
-    h = d
-    for m in range(1, itmax + 1):
-        m2 = 2 * m
-        aa = m * (b - m) * x / ((qam + m2) * (a + m2))
-        d = 1.0 + aa * d
-        d = 1.0 / (d if abs(d) > tiny else tiny)
-        c = 1.0 + aa / c
-        c = c if abs(c) > tiny else tiny
-        h *= d * c
-        aa = -(a + m) * (qab + m) * x / ((a + m2) * (qap + m2))
-        d = 1.0 + aa * d
-        d = 1.0 / (d if abs(d) > tiny else tiny)
-        c = 1.0 + aa / c
-        c = c if abs(c) > tiny else tiny
-        de = d * c
-        h *= de
-        if abs(de - 1.0) < eps:
-            break
-    return h
-
-
-def betainc(a: float, b: float, x: float) -> float:
-    """Regularised incomplete beta I_x(a, b), 0 <= x <= 1."""
-    if x <= 0.0:
-        return 0.0
-    if x >= 1.0:
-        return 1.0
-    lbt = math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b) + a * math.log(x) + b * math.log1p(-x)
-    bt = math.exp(lbt)
-    if x < (a + 1.0) / (a + b + 2.0):
-        return bt * _betacf(a, b, x) / a
-    return 1.0 - bt * _betacf(b, a, 1.0 - x) / b
+from scipy import stats
 
 
 def t_two_sided_p(t: float, df: float) -> float:
-    """P(|T| >= |t|) for Student's t with ``df`` degrees of freedom."""
+    """P(|T| >= |t|) for Student's t with ``df`` degrees of freedom (0 for an infinite ``t``)."""
     if not math.isfinite(t):
         return 0.0
-    return betainc(df / 2.0, 0.5, df / (df + t * t))
+    return float(2.0 * stats.t.sf(abs(t), df))
 
 
 def paired_t(x, y) -> dict:
-    """Paired t-test of mean(x - y) = 0. Returns t, df, p (two-sided), mean_diff.
+    """Paired t-test of mean(x - y) = 0.
 
-    All differences equal: p = 1 when they are all zero (identical runs), 0 otherwise.
-    Fewer than 2 pairs: p = nan.
+    Parameters
+    ----------
+    x, y : (n,) paired samples (same seeds), any unit.
+
+    Returns
+    -------
+    dict with ``t`` (statistic), ``df`` (n - 1), ``p`` (two-sided) and ``mean_diff`` (mean of x - y,
+    the unit of x). All differences equal: p = 1 when they are all zero (identical runs), 0
+    otherwise. Fewer than 2 pairs: t = p = nan.
     """
     d = np.asarray(x, dtype=float) - np.asarray(y, dtype=float)
     n = len(d)
@@ -73,12 +42,16 @@ def paired_t(x, y) -> dict:
     if s == 0.0:
         return {"t": 0.0 if m == 0 else math.copysign(math.inf, m), "df": n - 1, "p": 1.0 if m == 0 else 0.0,
                 "mean_diff": m}
-    t = m / (s / math.sqrt(n))
-    return {"t": t, "df": n - 1, "p": t_two_sided_p(t, n - 1), "mean_diff": m}
+    r = stats.ttest_rel(np.asarray(x, dtype=float), np.asarray(y, dtype=float))
+    return {"t": float(r.statistic), "df": n - 1, "p": float(r.pvalue), "mean_diff": m}
 
 
 def sign_flip(x, y, n_perm: int = 20000, seed: int = 0) -> float:
-    """Two-sided sign-flip permutation p-value of mean(x - y) (exact for n <= 16)."""
+    """Two-sided sign-flip permutation p-value of mean(x - y) (exact for n <= 16).
+
+    ``x, y`` : (n,) paired samples. Above 16 pairs, ``n_perm`` random sign vectors drawn with
+    ``seed`` (so the p-value is reproducible).
+    """
     d = np.asarray(x, dtype=float) - np.asarray(y, dtype=float)
     n = len(d)
     if n == 0:

@@ -197,15 +197,18 @@ class Dispatcher:
         self.close()
 
 
-def main(argv: list[str] | None = None) -> int:
-    from services.runtime.transport import TransportConfig, add_transport_args
+def add_args(p: argparse.ArgumentParser) -> None:
+    from services.runtime.transport import add_transport_args
 
-    p = argparse.ArgumentParser(prog="darc worker", description="experiment worker: runs episodes sent over Zenoh")
-    p.add_argument("--robot", default="fetch")
+    p.add_argument("--robot", default="fetch", help="robot key prefix (default fetch)")
     p.add_argument("--id", default=None, help="worker id ([A-Za-z0-9_-]); default HOST-PID")
-    p.add_argument("-v", "--verbose", action="store_true")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     add_transport_args(p)
-    a = p.parse_args(argv)
+
+
+def run(a: argparse.Namespace) -> int:
+    from services.runtime.transport import TransportConfig
+
     logging.basicConfig(level=logging.DEBUG if a.verbose else logging.INFO,
                         format="%(asctime)s worker %(levelname)s %(message)s")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -215,6 +218,12 @@ def main(argv: list[str] | None = None) -> int:
                                 multicast=a.multicast, zenoh_config=a.zenoh_config)
     serve(a.robot, keys.check_robot(a.id or default_id()), transport)
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="darc worker", description="experiment worker: runs episodes sent over Zenoh")
+    add_args(p)
+    return run(p.parse_args(argv))
 
 
 if __name__ == "__main__":

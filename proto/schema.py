@@ -63,6 +63,9 @@ SCHEMAS: dict[str, tuple[Field, ...]] = {
         F("torso", "f64", unit="m", doc="torso lift height"),
         F("ee", "f64", (6,), "m, rad", doc="end-effector pose [x, y, z, roll, pitch, yaw], inertial"),
         F("saturated", "bool", required=False, doc="the last command was clipped to the limits"),
+        F("cost", "f64", (3,), required=False,
+          doc="tracking, control and pose terms of eq. (20) of the step that led to this state "
+              "(simulator only; absent at step 0 and from a real robot's bridge)"),
     ),
     "human_pose": (
         F("step", "i64"),

@@ -32,6 +32,7 @@ class PlannerClient:
         if transport is None:
             eps = tuple(connect) if connect else tuple(loopback(p) for p in DEFAULT_PORTS.values() if p)
             transport = TransportConfig(mode="peer", connect=eps, secure=secure, identity="client")
+        self.endpoints = tuple(transport.connect) or ("the Zenoh configuration's endpoints",)
         self.session = zenoh.open(transport.to_zenoh())
 
     def _get(self, key: str, payload: bytes, encoding) -> tuple[bytes, bool]:
@@ -55,7 +56,17 @@ class PlannerClient:
     def plan_json(self, request: dict | str) -> dict:
         """Send a JSON plan_request (dict or JSON text; ``v`` and ``kind`` are added when
         missing) with JSON encoding; return the JSON reply (a plan_reply or an error)."""
-        req = json.loads(request) if isinstance(request, str) else dict(request)
+        if isinstance(request, str):
+            try:
+                req = json.loads(request)
+            except json.JSONDecodeError as exc:
+                raise PlanError(f"--json: expected a JSON object but found invalid JSON ({exc.msg} at line {exc.lineno}, "
+                                f"column {exc.colno})") from None
+        else:
+            req = request
+        if not isinstance(req, dict):
+            raise PlanError(f"--json: expected a JSON object (a plan_request) but found {type(req).__name__}")
+        req = dict(req)
         req.setdefault("v", SCHEMA_VERSION)
         req.setdefault("kind", "plan_request")
         raw, _ = self._get(keys.plan(self.robot), json.dumps(req).encode(), zenoh.Encoding.APPLICATION_JSON)

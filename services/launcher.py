@@ -2,9 +2,11 @@
 
 Every service is its own ``python -m services.<name>`` process and a Zenoh peer listening on
 its own loopback port (``--base-port`` + offset) and connecting to the others; multicast
-scouting is off and no router is needed. The launcher joins the same network, waits for the
-simulator's ``episode`` report, prints it, and stops every process with SIGINT (SIGKILL after
-a grace period). Topology and defaults: ``deploy/embedded.toml``.
+scouting is off and no router is needed. Before any process starts, the launcher resolves and
+validates every service's configuration (``services.upconfig``) and writes it to one TOML file
+that each service is started with. It joins the same network, waits for the simulator's
+``episode`` report, prints it, and stops every process with SIGINT (SIGKILL after a grace
+period). Topology: ``deploy/embedded.toml``.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import os
 import signal
 import subprocess
 import sys
+import shutil
 import tempfile
 import threading
 import time
@@ -23,13 +26,16 @@ from pathlib import Path
 
 import numpy as np
 
-from proto import keys
+from proto import codec, keys
+from services.domain.scenario import SCENARIOS
+from services.runtime.config import ConfigError
 from services.runtime.transport import TransportConfig, loopback
+from services.upconfig import SHORTCUTS, render, resolve
 
 log = logging.getLogger(__name__)
 
 ORDER = ("sampler", "predictor", "planner", "simulator")
-OFFSET = {"simulator": 1, "predictor": 2, "sampler": 3, "planner": 4, "bridge": 5, "launcher": 9}
+OFFSET = {"simulator": 1, "predictor": 2, "sampler": 3, "planner": 4, "bridge": 5, "viz": 6, "launcher": 9}
 
 
 def free_base_port() -> int:
@@ -64,58 +70,44 @@ def endpoints(base_port: int, name: str, names=ORDER) -> list[str]:
     return args
 
 
-def service_args(name: str, a: argparse.Namespace) -> list[str]:
-    common = ["--robot", a.robot]
-    if a.config:
-        common += ["--config", a.config]
-    if a.secure:
-        common += ["--secure", a.secure]
-    if name == "simulator":
-        out = ["--scenario", a.scenario, "--steps", str(a.steps), "--seed", str(a.seed), "--eta", str(a.eta),
-               "--clock", a.clock, "--plant", a.plant, "--q", str(a.q)]
-        if a.rate:
-            out += ["--rate", str(a.rate)]
-        if a.trace:
-            out += ["--trace", a.trace]
-        if a.record:
-            out += ["--rerun", a.record]
-        if a.spawn:
-            out += ["--rerun-spawn"]
-        return common + out
-    if name == "planner":
-        drift = a.drift or ("mean" if a.backend == "lstm" else "add")
-        # lockstep is for reproducible experiments: wait for the sampler and the forecast as
-        # long as it takes (a loaded machine must not change the result); realtime keeps the
-        # planner's short defaults and degrades instead.
-        waits = ["--sampler-timeout", "30", "--forecast-timeout", "30"] if a.clock == "lockstep" else []
-        if a.record or a.spawn:
-            waits.append("--publish-candidates")  # the viewer shows the candidate set
-        if a.no_speculate:
-            waits.append("--no-speculate")
-        return common + ["--seed", str(a.seed), "--method", a.method, "-H", str(a.horizon), "--q", str(a.q),
-                         "--eta", str(a.eta), "--drift", drift, *waits]
-    if name == "predictor":
-        return common + ["--backend", a.backend, "--scenario", a.scenario, "--steps", str(a.steps)]
-    if name == "sampler":
-        return common + ["--generator", a.generator]
-    if name == "bridge":
-        return common + (["--rate", str(a.rate)] if a.rate else [])
-    raise ValueError(name)
+def started_services(a: argparse.Namespace) -> tuple[str, ...]:
+    """The processes of this ``darc up``, in start order (the viz first, so it sees step 0)."""
+    viz = ("viz",) if getattr(a, "record", None) or getattr(a, "spawn", False) else ()
+    plant = ("bridge",) if a.bridge else ("simulator",)
+    return viz + ("sampler", "predictor", "planner") + plant
+
+
+def check_ports(base_port: int, names) -> None:
+    """Every listening port of the mesh free on loopback, or a ConfigError that says which."""
+    import socket
+
+    for name in (*names, "launcher"):
+        port = base_port + OFFSET[name]
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                raise ConfigError(f"--base-port {base_port}: port {port} ({name}) on 127.0.0.1 is in use "
+                                  f"(another darc up?); choose a free block with --base-port N") from None
 
 
 class Launcher:
-    """Start, watch and stop the service processes."""
+    """Resolve the configuration, then start, watch and stop the service processes."""
 
     def __init__(self, a: argparse.Namespace):
         self.a = a
         self.procs: dict[str, subprocess.Popen] = {}
-        self.order = ORDER if not a.bridge else ("sampler", "predictor", "planner", "bridge")
+        self.order = started_services(a)
+        self.configs = resolve(a, self.order)
+        self.own_logdir = not a.logdir
         self.logdir = Path(a.logdir or tempfile.mkdtemp(prefix="darc-up-"))
         self.logdir.mkdir(parents=True, exist_ok=True)
+        self.config_file = self.logdir / "darc-up.toml"
+        self.config_file.write_text(render(self.configs))
 
     def start(self, name: str) -> subprocess.Popen:
-        cmd = ([sys.executable, "-m", f"services.{name}"] + service_args(name, self.a)
-               + endpoints(self.a.base_port, name, self.order))
+        cmd = [sys.executable, "-m", f"services.{name}", "--config", str(self.config_file)]
+        cmd += (["--secure", self.a.secure] if self.a.secure else []) + endpoints(self.a.base_port, name, self.order)
         err = None if self.a.verbose else open(self.logdir / f"{name}.log", "w")
         log.info("starting %s: %s", name, " ".join(cmd))
         p = subprocess.Popen(cmd, stdout=err or None, stderr=subprocess.STDOUT if err else None,
@@ -138,15 +130,21 @@ class Launcher:
                 codes[name] = p.wait()
         return codes
 
+    def cleanup(self) -> None:
+        """Remove the log folder this launcher made (after a clean run)."""
+        if self.own_logdir:
+            shutil.rmtree(self.logdir, ignore_errors=True)
+
 
 def up_namespace(**kw) -> argparse.Namespace:
-    """The ``darc up`` arguments with defaults, overridden by ``kw``."""
+    """The ``darc up`` arguments as if typed: only ``kw`` overrides the configuration."""
     p = argparse.ArgumentParser()
     add_args(p)
     a = p.parse_args([])
+    valid = set(vars(a)) | set(SHORTCUTS)
     for k, v in kw.items():
-        if not hasattr(a, k):
-            raise ValueError(f"{k}: not a darc up option")
+        if k not in valid:
+            raise ValueError(f"{k}: not a darc up option; expected one of {sorted(valid)}")
         setattr(a, k, v)
     return a
 
@@ -160,7 +158,7 @@ def bench_loop(rate: float = 100.0, seconds: float = 60.0, method: str = "PO-HU"
 
     steps = int(round(rate * seconds))
     a = up_namespace(clock="realtime", rate=rate, steps=steps, method=method, base_port=base_port, json=True,
-                     generator=generator, backend=backend, no_speculate=not speculate, timeout=seconds * 3 + 120)
+                     generator=generator, backend=backend, speculate=speculate, timeout=seconds * 3 + 120)
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
         code = run(a)
@@ -173,10 +171,9 @@ def bench_loop(rate: float = 100.0, seconds: float = 60.0, method: str = "PO-HU"
             "speculate": speculate, "planner_timings_ms": res.get("planner_timings_ms", {}), "ok": True}
 
 
-def run_bridge(a: argparse.Namespace) -> int:
+def run_bridge(a: argparse.Namespace, la: "Launcher") -> int:
     """``darc up --bridge``: the services with the ROS 2 bridge in the simulator's place, until
     Ctrl-C (a real robot has no episode end)."""
-    la = Launcher(a)
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -195,129 +192,195 @@ def run_bridge(a: argparse.Namespace) -> int:
     return 1 if bad else 0
 
 
-def run(a: argparse.Namespace) -> int:
-    import zenoh
+class _Watch:
+    """The launcher's Zenoh session: the episode report and the planner's per-step timings."""
 
-    from proto import codec
+    def __init__(self, a: argparse.Namespace, robot: str, steps: int):
+        import zenoh
 
-    if a.bridge:
-        return run_bridge(a)
-    la = Launcher(a)
-    transport = TransportConfig(listen=(loopback(a.base_port + OFFSET["launcher"]),),
-                                connect=tuple(loopback(a.base_port + OFFSET[n]) for n in ORDER),
-                                secure=a.secure, identity="client")
-    done = threading.Event()
-    result: dict = {}
+        self.done = threading.Event()
+        self.result: dict = {}
+        self.timings: dict[str, list[float]] = {}
+        self.steps = steps
+        transport = TransportConfig(listen=(loopback(a.base_port + OFFSET["launcher"]),),
+                                    connect=tuple(loopback(a.base_port + OFFSET[n]) for n in started_services(a)),
+                                    secure=a.secure, identity="client")
+        self.session = zenoh.open(transport.to_zenoh())
+        self.subs = [self.session.declare_subscriber(keys.episode(robot), self._on_episode),
+                     self.session.declare_subscriber(keys.command(robot), self._on_command)]
 
-    def on_episode(sample) -> None:
+    def _on_episode(self, sample) -> None:
         try:
             msg = codec.decode(sample.payload.to_bytes(), "episode")
         except Exception as exc:
             log.warning("bad episode report: %s", exc)
             return
-        if msg.get("done") or msg["steps"] >= a.steps:
-            result.update(msg)
-            done.set()
+        if msg.get("done") or msg["steps"] >= self.steps:
+            self.result.update(msg)
+            self.done.set()
 
-    timings: dict[str, list[float]] = {}
-
-    def on_command(sample) -> None:  # the planner's per-step timings, summarised in the report
+    def _on_command(self, sample) -> None:
         try:
             msg = codec.decode(sample.payload.to_bytes(), "command")
         except Exception:
             return
         for name, ms in msg.get("timings", {}).items():
-            timings.setdefault(name, []).append(ms)
+            self.timings.setdefault(name, []).append(ms)
 
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+        self.session.close()
+
+
+def _wait_episode(a: argparse.Namespace, la: Launcher, w: _Watch, stop_requested: threading.Event) -> int | None:
+    """Start the services and wait for the episode report; an exit code on failure, else None."""
+    t0 = time.monotonic()
+    for name in la.order:
+        la.start(name)
+    while not w.done.wait(0.2):
+        dead = {n: p.returncode for n, p in la.procs.items() if p.poll() is not None and p.returncode != 0}
+        if dead:
+            print(f"darc up: service(s) exited early: {dead}; logs in {la.logdir}", file=sys.stderr)
+            return 1
+        if la.procs["simulator"].poll() is not None and not w.done.is_set():
+            w.done.wait(1.0)
+            if not w.result:
+                print(f"darc up: the simulator ended without an episode report; logs in {la.logdir}", file=sys.stderr)
+                return 1
+        if a.timeout and time.monotonic() - t0 > a.timeout:
+            print(f"darc up: no episode report within {a.timeout} s; logs in {la.logdir}", file=sys.stderr)
+            return 1
+    if a.keep and not stop_requested.is_set():
+        print("services up; Ctrl-C stops them", file=sys.stderr)
+        stop_requested.wait()
+    return None
+
+
+def _report(a: argparse.Namespace, la: Launcher, w: _Watch, wall: float, codes: dict) -> dict:
+    sim, pl = la.configs["simulator"], la.configs["planner"]
+    out = {"scenario": sim.scenario, "method": pl.method, "seed": sim.seed, "eta": sim.eta, "H": pl.H,
+           "clock": sim.clock, "backend": la.configs["predictor"].backend,
+           **{k: v for k, v in w.result.items() if k not in ("v", "kind")}, "wall_s": wall, "exit_codes": codes,
+           "planner_timings_ms": {n: {"p50": round(float(np.median(v)), 3), "p99": round(float(np.percentile(v, 99)), 3)}
+                                  for n, v in sorted(w.timings.items())}}
+    if a.json:
+        print(json.dumps(out))
+        return out
+    print(f"scenario {out['scenario']}  method {out['method']}  seed {out['seed']}  eta {out['eta']}  H {out['H']}  "
+          f"({out['clock']}, {len(la.order)} services over Zenoh)")
+    print(f"total cost C_total (eq. 20): {out['total_cost']:.2f}")
+    print(f"mean tracking error: {out['tracking_error'] * 1000:.2f} mm")
+    print(f"steps {out['steps']}, missed {out['missed']}, clipped {out['saturated_steps']}; "
+          f"state->command p50 {out.get('latency_p50_ms', float('nan')):.2f} ms, "
+          f"p99 {out.get('latency_p99_ms', float('nan')):.2f} ms; wall {out['wall_s']:.1f} s")
+    return out
+
+
+def run(a: argparse.Namespace) -> int:
+    """``darc up``: resolve and validate the configuration (ConfigError before any process
+    starts), then run one episode (or the bridge until Ctrl-C)."""
+    la = Launcher(a)
+    if a.print_config:
+        print(la.config_file.read_text(), end="")
+        la.cleanup()
+        return 0
+    check_ports(a.base_port, la.order)
+    if a.bridge:
+        return run_bridge(a, la)
     stop_requested = threading.Event()
 
     def on_signal(*_):
         stop_requested.set()
-        done.set()
+        w.done.set()
 
+    w = _Watch(a, la.configs["simulator"].robot, la.configs["simulator"].steps)
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
-    session = zenoh.open(transport.to_zenoh())
-    sub = session.declare_subscriber(keys.episode(a.robot), on_episode)
-    sub_cmd = session.declare_subscriber(keys.command(a.robot), on_command)
     t0 = time.monotonic()
     try:
-        for name in ORDER:
-            la.start(name)
-        while not done.wait(0.2):
-            dead = {n: p.returncode for n, p in la.procs.items() if p.poll() is not None and p.returncode != 0}
-            if dead:
-                print(f"darc up: service(s) exited early: {dead}; logs in {la.logdir}", file=sys.stderr)
-                return 1
-            if la.procs["simulator"].poll() is not None and not done.is_set():
-                done.wait(1.0)
-                if not result:
-                    print(f"darc up: the simulator ended without an episode report; logs in {la.logdir}", file=sys.stderr)
-                    return 1
-            if a.timeout and time.monotonic() - t0 > a.timeout:
-                print(f"darc up: no episode report within {a.timeout} s; logs in {la.logdir}", file=sys.stderr)
-                return 1
-        if a.keep and not stop_requested.is_set():
-            print("services up; Ctrl-C stops them", file=sys.stderr)
-            stop_requested.wait()
+        failed = _wait_episode(a, la, w, stop_requested)
     finally:
         codes = la.stop()
-        sub.undeclare()
-        sub_cmd.undeclare()
-        session.close()
-    if not result:
+        w.close()
+    if failed is not None:
+        return failed
+    if not w.result:
         return 130 if stop_requested.is_set() else 1
-    out = {"scenario": a.scenario, "method": a.method, "seed": a.seed, "eta": a.eta, "H": a.horizon,
-           "clock": a.clock, "backend": a.backend, **{k: v for k, v in result.items() if k not in ("v", "kind")},
-           "wall_s": time.monotonic() - t0, "exit_codes": codes,
-           "planner_timings_ms": {n: {"p50": round(float(np.median(v)), 3), "p99": round(float(np.percentile(v, 99)), 3)}
-                                  for n, v in sorted(timings.items())}}
-    if a.json:
-        print(json.dumps(out))
-    else:
-        print(f"scenario {a.scenario}  method {a.method}  seed {a.seed}  eta {a.eta}  H {a.horizon}  "
-              f"({a.clock}, {len(ORDER)} services over Zenoh)")
-        print(f"total cost C_total (eq. 20): {out['total_cost']:.2f}")
-        print(f"mean tracking error: {out['tracking_error'] * 1000:.2f} mm")
-        print(f"steps {out['steps']}, missed {out['missed']}, clipped {out['saturated_steps']}; "
-              f"state->command p50 {out.get('latency_p50_ms', float('nan')):.2f} ms, "
-              f"p99 {out.get('latency_p99_ms', float('nan')):.2f} ms; wall {out['wall_s']:.1f} s")
+    _report(a, la, w, time.monotonic() - t0, codes)
     bad = {n: c for n, c in codes.items() if c not in (0, -signal.SIGINT, 130)}
     if bad:
         print(f"darc up: unclean exit codes {bad}; logs in {la.logdir}", file=sys.stderr)
         return 1
+    la.cleanup()
     return 0
 
 
-def add_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", choices=("A", "B"), default="A")
-    p.add_argument("--method", default="PO-HU")
-    p.add_argument("--steps", type=int, default=500)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--eta", type=float, default=0.3)
-    p.add_argument("--horizon", "-H", type=int, default=8)
-    p.add_argument("--q", type=float, default=1500.0)
-    p.add_argument("--backend", default="nominal", help="predictor backend: nominal, lstm, constant_velocity, hold")
-    p.add_argument("--generator", default="cvae", help="sampler generator: cvae (refined), cvae-raw or nullspace")
-    p.add_argument("--drift", choices=("add", "mean"), default=None,
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1 but found {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1 but found {text!r}")
+    return v
+
+
+def _nonneg_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0 but found {text!r}") from None
+    if not (v >= 0 and v < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0 but found {text!r}")
+    return v
+
+
+def _episode_args(p: argparse.ArgumentParser) -> None:
+    """Flags that set service fields (services.upconfig.SHORTCUTS); absent unless typed."""
+    from services.planner.core import METHODS
+    from services.predictor.forecast import BACKENDS
+    from services.sampler.generators import GENERATORS
+
+    S = argparse.SUPPRESS
+    g = p.add_argument_group("episode (each flag overrides the --config file; defaults: the services' own)")
+    g.add_argument("--scenario", choices=SCENARIOS, default=S, help="trajectory (default A)")
+    g.add_argument("--method", choices=tuple(METHODS), default=S, help="planner method of Table 3 (default PO-HU)")
+    g.add_argument("--steps", type=_positive_int, default=S, help="control steps T (default 500)")
+    g.add_argument("--seed", type=int, default=S, help="episode seed: human disturbance and candidate draws (default 0)")
+    g.add_argument("--eta", type=_nonneg_float, default=S, help="disturbance strength (default 0.3)")
+    g.add_argument("--horizon", "-H", type=_positive_int, default=S, help="planning horizon H (default 8)")
+    g.add_argument("--q", type=_nonneg_float, default=S, help="tracking weight: Q = q I6 (default 1500)")
+    g.add_argument("--backend", choices=BACKENDS, default=S,
+                   help="predictor backend (default nominal: the known path, the paper's N experiments)")
+    g.add_argument("--generator", choices=GENERATORS, default=S,
+                   help="sampler's candidates: cvae (refined, default), cvae-raw (the paper's) or nullspace")
+    g.add_argument("--drift", choices=("add", "mean"), default=S,
                    help="DESIGN decision 6; default 'mean' with the LSTM backend, 'add' otherwise")
-    p.add_argument("--no-speculate", action="store_true",
+    g.add_argument("--no-speculate", dest="speculate", action="store_false", default=S,
                    help="planner draws candidates only when a state arrives (no speculative draw for the next step)")
-    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
-    p.add_argument("--rate", type=float, default=0.0, help="realtime rate (Hz); default 1/dt")
-    p.add_argument("--plant", choices=("kinematic", "pybullet"), default="pybullet")
-    p.add_argument("--robot", default="fetch")
-    p.add_argument("--config", default=None, help="TOML file with per-service tables")
-    p.add_argument("--base-port", type=int, default=7450)
-    p.add_argument("--trace", default=None, help="simulator writes per-step arrays to this .npz")
-    p.add_argument("--record", default=None, metavar="FILE.rrd", help="record the episode for Rerun")
-    p.add_argument("--spawn", action="store_true", help="stream the episode to a spawned Rerun viewer")
-    p.add_argument("--logdir", default=None)
-    p.add_argument("--timeout", type=float, default=0.0, help="give up after this many seconds (0: never)")
+    g.add_argument("--clock", choices=("lockstep", "realtime"), default=S,
+                   help="lockstep (deterministic, default) or realtime (wall clock at --rate)")
+    g.add_argument("--rate", type=_nonneg_float, default=S, help="realtime rate in Hz (default 1/dt)")
+    g.add_argument("--plant", choices=("kinematic", "pybullet"), default=S, help="simulated plant")
+    g.add_argument("--robot", default=S, help="robot key prefix (default fetch)")
+    g.add_argument("--trace", default=S, metavar="FILE.npz", help="simulator writes per-step arrays to this file")
+    g.add_argument("--record", default=S, metavar="FILE.rrd", help="record the episode for Rerun (starts the viz service)")
+    g.add_argument("--spawn", action="store_true", default=S, help="stream the episode to a spawned Rerun viewer")
+
+
+def add_args(p: argparse.ArgumentParser) -> None:
+    _episode_args(p)
+    p.add_argument("--config", default=None, metavar="FILE",
+                   help="TOML file: [episode] for shared fields, [<service>] tables (deploy/embedded.toml)")
+    p.add_argument("--print-config", action="store_true", help="print the resolved configuration of every service and exit")
+    p.add_argument("--base-port", type=int, default=7450, help="the mesh listens on base+1..base+9 on loopback (default 7450)")
+    p.add_argument("--logdir", default=None, help="service logs here (default: a temporary folder, removed after a clean run)")
+    p.add_argument("--timeout", type=_nonneg_float, default=0.0, help="give up after this many seconds (0: never)")
     p.add_argument("--keep", action="store_true", help="keep the services up after the episode until Ctrl-C")
     p.add_argument("--bridge", action="store_true",
                    help="a real robot: the ROS 2 bridge (rmw_zenoh) replaces the simulator; runs until Ctrl-C")
     p.add_argument("--secure", default=None, metavar="CERTS_DIR",
                    help="secure profile: mutual TLS + access control (certificates from 'darc certs')")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the episode report as one JSON object")
     p.add_argument("--verbose", action="store_true", help="services log to this terminal")

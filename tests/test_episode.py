@@ -131,4 +131,5 @@ def test_cli_run_json():
 def test_cli_bad_method_is_a_clear_error():
     out = subprocess.run([sys.executable, "-m", "darc.cli", "run", "--steps", "2", "--method", "XX"],
                          capture_output=True, text=True)
-    assert out.returncode == 2 and "method: expected one of" in out.stderr
+    assert out.returncode == 2 and "argument --method: invalid choice: 'XX'" in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1 and "Traceback" not in out.stderr

@@ -15,9 +15,13 @@ import time
 import numpy as np
 import pytest
 
-from experiments import table3
+from scipy import stats as sps
+
 from experiments.episodes import make_spec, run_local, run_services
 from experiments.stats import paired_t, sign_flip, t_two_sided_p
+from experiments.table3 import cli as table3
+from experiments.table3.grid import T5_HORIZONS
+from experiments.table3.run import Cache, cell_config
 
 PY = sys.executable
 
@@ -32,6 +36,31 @@ def test_t_distribution_and_paired_tests():
     r = paired_t([1, 2, 3, 4], [0, 1, 1, 1])
     assert abs(r["t"] - 1.75 / (math.sqrt(2.75 / 3) / 2)) < 1e-12 and 0.03 < r["p"] < 0.04
     assert sign_flip([1, 2, 3, 4], [0, 1, 1, 1]) == 2 / 16
+
+
+def test_paired_t_equals_closed_form_and_not_a_wrong_test():
+    x, y = [1, 2, 3, 4], [0, 1, 1, 1]  # d = (1, 1, 2, 3): mean 1.75, s^2 = 2.75 / 3, n = 4, df = 3
+    t = 1.75 / math.sqrt(2.75 / 3 / 4)
+    # Student's t with 3 degrees of freedom in closed form: P(|T| > t) = 1 - (2/pi) (atan(u) + u / (1 + u^2)), u = t / sqrt(3)
+    u = t / math.sqrt(3)
+    p = 1 - 2 / math.pi * (math.atan(u) + u / (1 + u * u))
+    r = paired_t(x, y)
+    assert r["df"] == 3 and r["mean_diff"] == 1.75
+    assert abs(r["t"] - t) < 1e-12 and abs(r["p"] - p) < 1e-12
+    assert abs(r["p"] - 2 * sps.t.sf(t, 3)) < 1e-14
+    # ... and not what a wrong test would give on the same data
+    wrong = {"one-sided": sps.t.sf(t, 3),
+             "std with ddof 0": 2 * sps.t.sf(1.75 / math.sqrt(2.75 / 4 / 4), 3),
+             "normal tail": 2 * sps.norm.sf(t),
+             "unpaired (Student)": sps.ttest_ind(x, y).pvalue,
+             "sign swapped pairs": paired_t(x, y[::-1])["p"]}
+    for name, pw in wrong.items():
+        assert abs(r["p"] - pw) > 1e-3, name
+    # scipy's paired t-test is the one-sample test of the differences
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(size=30), rng.normal(0.2, 1.0, size=30)
+    r = paired_t(a, b)
+    assert abs(r["p"] - sps.ttest_1samp(a - b, 0.0).pvalue) < 1e-12 and 0 < r["p"] < 1
 
 
 def test_episode_wrapper_equals_run_episode_and_splits_eq20():
@@ -65,7 +94,7 @@ def test_pipeline_reduced_grid_cached_and_resumable(tmp_path):
     p = cells["B_P|1500|0.3"]
     assert p["NPO-HU"]["total_cost"]["mean"] == p["NPO-NHU"]["total_cost"]["mean"]
     assert set(res["table4"]["cells"]) == {"A_N", "B_P"} and set(res["table4"]["cells"]["A_N"]) == {"1", "4", "6", "8"}
-    assert set(res["table5"]["cells"]) == {str(h) for h in table3.T5_HORIZONS}
+    assert set(res["table5"]["cells"]) == {str(h) for h in T5_HORIZONS}
     assert res["timing"]["episodes_run"] == 2 * 3 * 2
     report = (tmp_path / "REPORT.md").read_text()
     assert "Trials per cell: 2" in report and "Table 3" in report and "Claims" in report
@@ -73,14 +102,33 @@ def test_pipeline_reduced_grid_cached_and_resumable(tmp_path):
         assert (tmp_path / "figures" / f).stat().st_size > 10_000
     # local run of the same spec equals what the pool produced and cached
     loc = run_local(make_spec("A", "nominal", "NPO-HU", 8, 1500.0, 0.3, 1, 12))
-    cache = table3.Cache(tmp_path / "cache")
+    cache = Cache(tmp_path / "cache")
     spec = make_spec("A", "nominal", "NPO-HU", 8, 1500.0, 0.3, 1, 12)
-    assert cache.cell(table3.cell_config(spec, "local"))["results"]["1"]["total_cost"] == loc["total_cost"]
+    assert cache.cell(cell_config(spec, "local"))["results"]["1"]["total_cost"] == loc["total_cost"]
     # a second run takes everything from the cache (more trials would only run the new seeds)
     assert table3.main(argv + ["--parts", "table3"]) == 0
     res2 = json.loads((tmp_path / "results.json").read_text())
     assert res2["timing"]["episodes_run"] == 0
     assert res2["table3"]["cells"] == {k: v for k, v in res["table3"]["cells"].items()}
+
+
+def test_cli_flags_help_and_bad_input(capsys):
+    import argparse
+
+    from experiments.common import command_line
+
+    p = argparse.ArgumentParser()
+    table3.add_args(p)
+    for a in p._actions:
+        assert a.help, a.option_strings
+    for argv, flag in ((["--parts", "table3,tabel4"], "--parts"), (["--methods", "PO-HUU"], "--methods"),
+                       (["--trajs", "C_N"], "--trajs"), (["--qs", "1500,x"], "--qs"), (["--steps", "0"], "--steps")):
+        assert table3.main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and flag in err[0], err
+    args = p.parse_args(["--trials", "2", "--no-cache", "--connect", "tcp/h:1", "--connect", "tcp/h:2"])
+    assert command_line("darc experiment table3", args, table3.add_args) == (
+        "darc experiment table3 --trials 2 --connect tcp/h:1 --connect tcp/h:2 --no-cache")
 
 
 def test_via_services_equals_local():

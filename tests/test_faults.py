@@ -131,3 +131,70 @@ def test_kill_and_restart_every_service_mid_episode(tmp_path):
     assert len(outage) >= 15 and np.all(outage == 0.0), "robot not stopped while the planner was down"
     after = u[k_dead_end + 40:]
     assert np.any(np.abs(after) > 0), "episode did not resume with the restarted planner"
+
+
+class Tokens:
+    """The services' liveliness tokens as seen by a test session (a liveliness subscriber
+    with history); :meth:`wait` blocks on a condition until a token is up or gone."""
+
+    def __init__(self, session: zenoh.Session, robot: str = "fetch"):
+        self.cv = threading.Condition()
+        self.up: set[str] = set()
+        self.sub = session.liveliness().declare_subscriber(keys.alive(robot, "*"), self._on_token, history=True)
+
+    def _on_token(self, sample) -> None:
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self.cv:
+            (self.up.add if sample.kind == zenoh.SampleKind.PUT else self.up.discard)(name)
+            self.cv.notify_all()
+
+    def wait(self, name: str, up: bool, timeout: float) -> None:
+        with self.cv:
+            if not self.cv.wait_for(lambda: (name in self.up) == up, timeout):
+                raise AssertionError(f"{name}: expected its token {'up' if up else 'gone'} within {timeout} s; "
+                                     f"tokens up: {sorted(self.up)}")
+
+
+def test_planner_health_ok_again_once_the_sampler_returns_after_a_plan_query_found_it_gone(tmp_path):
+    """A plan query that finds the sampler gone marks the planner degraded; once the sampler is
+    back, the next plan query that gets its candidates clears it (no control path involved)."""
+    from services.client import PlannerClient
+    from services.domain.scenario import THETA_GIVEN
+    from tests.test_services import reference_window
+
+    base = free_base_port()
+    names = ("sampler", "planner")
+    args = {"sampler": (), "planner": ("--sampler-timeout", "0.5")}
+    procs = {n: launch(n, base, *args[n], log=tmp_path / f"{n}.log") for n in names}
+    eps = tuple(loopback(base + OFFSET[n]) for n in NAMES)
+    session = zenoh.open(TransportConfig(connect=eps).to_zenoh())
+    client = PlannerClient(transport=TransportConfig(connect=eps), timeout=10.0)
+    tokens = Tokens(session)
+
+    def plan() -> dict:
+        return client.plan(theta0=np.array(THETA_GIVEN), base=np.zeros(3), reference=reference_window(8))
+
+    try:
+        for n in names:
+            tokens.wait(n, True, 60)
+        assert len(plan()["J_star"]) == 21 and client.health("planner")["state"] == "ok"
+
+        procs["sampler"].send_signal(signal.SIGKILL)
+        procs["sampler"].wait()
+        tokens.wait("sampler", False, 30)
+        assert len(plan()["J_star"]) == 1  # theta0 alone: the plan query found the sampler gone
+        assert client.health("planner")["state"] == "degraded"
+
+        procs["sampler"] = launch("sampler", base, *args["sampler"], log=tmp_path / "sampler.log")
+        tokens.wait("sampler", True, 60)
+        # the planner's own liveliness subscriber may see the token a moment after ours
+        sizes = []
+        while len(sizes) < 50 and (not sizes or sizes[-1] != 21):
+            sizes.append(len(plan()["J_star"]))
+        assert sizes[-1] == 21, f"no plan with the sampler's candidates after it came back: sizes {sizes}"
+        assert client.health("planner")["state"] == "ok"
+    finally:
+        client.close()
+        session.close()
+        codes = stop_all(procs)
+    assert codes == {n: 0 for n in names}, codes

@@ -16,7 +16,7 @@ from services.runtime.transport import TransportConfig, loopback
 from services.launcher import OFFSET
 from services.domain.scenario import THETA_GIVEN
 from tests.fuzz import malformed
-from tests.test_faults import NAMES, Watch, launch
+from tests.test_faults import NAMES, Tokens, Watch, launch
 from tests.test_services import free_base_port, stop_all
 
 N_PER_INPUT = 10_000
@@ -32,8 +32,11 @@ def test_fuzz_every_input(tmp_path):
     w = Watch(base, logdir=tmp_path)
     client = PlannerClient(transport=TransportConfig(connect=eps), timeout=5.0)
     session = zenoh.open(TransportConfig(connect=eps).to_zenoh())
+    tokens = Tokens(client.session)  # the client's own session sees every service before it asks
     rng = np.random.default_rng(1234)
     try:
+        for n in NAMES:
+            tokens.wait(n, True, 120)
         w.wait(lambda c: len(c) > 5, 60, "commands before fuzzing")
         t0 = time.monotonic()
         before = {n: client.health(n) for n in NAMES}

@@ -63,6 +63,28 @@ def test_rejections_name_the_field(mutate, reason, text):
     assert text in str(exc.value)
 
 
+def test_robot_state_cost_is_optional_and_round_trips():
+    """The cost terms of eq. (20) ride on robot_state from step 1 on; the golden state (no cost,
+    as at step 0 or from a bridge) stays valid and byte-exact."""
+    m = good("robot_state")
+    assert "cost" not in m
+    m["cost"] = [0.5, 0.25, 0.125]
+    raw = codec.encode(m, "robot_state")
+    back = codec.decode(raw, "robot_state")
+    assert back["cost"].dtype == np.float64 and back["cost"].tolist() == [0.5, 0.25, 0.125]
+    assert codec.to_plain(back) == m
+    assert codec.to_plain(codec.decode_json(codec.encode_json(m, "robot_state"), "robot_state")) == m
+    golden = (GOLDEN_DIR / "robot_state.msgpack").read_bytes()  # additive: one more map entry, at the end
+    assert raw[0] == golden[0] + 1 and raw[1:].startswith(golden[1:]) and list(msgpack.unpackb(raw))[-1] == "cost"
+    for bad, reason, text in [([1.0, 2.0], "shape", "robot_state.cost: expected shape (3,) but found (2,)"),
+                              ([1.0, float("inf"), 0.0], "nonfinite", "robot_state.cost: expected finite values"),
+                              ("abc", "type", "robot_state.cost: expected an array")]:
+        m["cost"] = bad
+        with pytest.raises(ProtoError) as exc:
+            codec.decode(msgpack.packb(m), "robot_state")
+        assert exc.value.reason == reason and text in str(exc.value)
+
+
 def test_symbolic_dimensions_must_agree():
     m = good("candidate_reply")
     m["pose_error"] = [0.0]  # K = 2 from theta, 1 here

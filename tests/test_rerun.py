@@ -40,7 +40,8 @@ def test_record_episode_and_read_back(tmp_path):
         rows[ent] = rows.get(ent, 0) + int(n)
     for ent in EXPECTED:
         assert rows.get(ent, 0) > 0, f"{ent} missing from the recording"
-    assert rows["/cost/total"] == steps and rows["/world/robot/gripper_link"] == steps
+    # the robot at the states 0..T (T: the end state); the cost of eq. (20) at the steps 0..T-1
+    assert rows["/cost/total"] == steps and rows["/world/robot/gripper_link"] == steps + 1
     # the logged per-step cost equals the simulator's own record
     logged = {}
     for block in printed.split("Chunk(")[1:]:

@@ -1,4 +1,4 @@
-"""CVAE evaluation report (experiments/cvae_report.py) and the compiled batch FK it relies on."""
+"""CVAE evaluation report (experiments/cvae_report/) and the compiled batch FK it relies on."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ import torch
 from services.domain.fastfk import FastFK
 from services.domain.robot import FetchModel
 from experiments import cvae_report as report
+from experiments.cvae_report.run import QUICK
 
 torch.set_num_threads(1)
 
@@ -111,3 +112,11 @@ def test_results_numbers_finite(quick):
 def test_main_rejects_bad_counts(capsys):
     assert report.main(["--trials", "0"]) == 2
     assert "--trials" in capsys.readouterr().err
+    assert report.main(["--loop-seeds", "-1"]) == 2
+    assert "--loop-seeds" in capsys.readouterr().err
+
+
+def test_quick_settings_and_command_recorded(quick):
+    res = _load(quick[0])
+    assert res["quick"] and res["settings"] == QUICK
+    assert res["command"] == f"python -m experiments.cvae_report --out {quick[0]} --quick"

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from proto import keys
 from services.bridge import rmw_zenoh
 from services.bridge.core import BridgeConfig, BridgeCore, arm_velocities_from_u, twist_from_u
-from services.runtime.config import from_file_and_args
+from services.runtime.config import add_service_args, config_from_args, service_parser, setup_logging
 from services.runtime.service import Service
 from services.runtime.transport import TransportConfig, add_transport_args, transport_from_args
 
@@ -160,32 +160,38 @@ def serve(cfg: BridgeServiceConfig, transport: TransportConfig, ready: threading
     return core
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="darc bridge", description=__doc__.splitlines()[0])
-    p.add_argument("--config", help="TOML file with a [bridge] table")
-    p.add_argument("--robot")
-    p.add_argument("--rate", dest="rate_hz", type=float)
-    p.add_argument("--deadman-periods", dest="deadman_periods", type=float)
+def add_args(p: argparse.ArgumentParser) -> None:
+    """The bridge's flags (config fields default to SUPPRESS: only typed flags override the file)."""
+    add_service_args(p, "bridge")
+    p.add_argument("--robot", help="DARC key prefix (default fetch)")
+    p.add_argument("--rate", dest="rate_hz", type=float, help="state publishing rate (Hz; default 1/dt)")
+    p.add_argument("--deadman-periods", dest="deadman_periods", type=float,
+                   help="periods without a fresh command before the robot is stopped")
     p.add_argument("--stale-after", dest="stale_after", type=float, help="max age (s) of odom/joint states")
     p.add_argument("--torso", type=float, help="torso height (m) when /joint_states carries none")
-    p.add_argument("--domain-id", dest="domain_id", type=int)
-    p.add_argument("--distro", choices=sorted(rmw_zenoh.DISTROS))
-    p.add_argument("--attachment", choices=(rmw_zenoh.ATTACHMENT_CURRENT, rmw_zenoh.ATTACHMENT_LEGACY))
-    p.add_argument("--node")
-    p.add_argument("--namespace")
-    p.add_argument("--cmd-vel", dest="cmd_vel_topic")
-    p.add_argument("--arm-topic", dest="arm_topic")
-    p.add_argument("--joint-states", dest="joint_states_topic")
-    p.add_argument("--odom", dest="odom_topic")
-    p.add_argument("--human-topic", dest="human_topic")
-    p.add_argument("-v", "--verbose", action="store_true")
+    p.add_argument("--domain-id", dest="domain_id", type=int, help="ROS_DOMAIN_ID of the robot's ROS 2 graph")
+    p.add_argument("--distro", choices=sorted(rmw_zenoh.DISTROS), help="ROS 2 distribution (type hashes)")
+    p.add_argument("--attachment", choices=(rmw_zenoh.ATTACHMENT_CURRENT, rmw_zenoh.ATTACHMENT_LEGACY),
+                   help="rmw_zenoh attachment format")
+    p.add_argument("--node", help="ROS node name of the bridge")
+    p.add_argument("--namespace", help="ROS namespace")
+    p.add_argument("--cmd-vel", dest="cmd_vel_topic", help="base velocity topic (geometry_msgs/Twist)")
+    p.add_argument("--arm-topic", dest="arm_topic", help="arm joint velocity topic")
+    p.add_argument("--joint-states", dest="joint_states_topic", help="sensor_msgs/JointState topic")
+    p.add_argument("--odom", dest="odom_topic", help="nav_msgs/Odometry topic")
+    p.add_argument("--human-topic", dest="human_topic", help="the human handle's pose topic")
     add_transport_args(p)
-    args = p.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(asctime)s bridge %(levelname)s %(message)s")
-    names = ("robot", "rate_hz", "deadman_periods", "stale_after", "torso", "domain_id", "distro", "attachment",
-             "node", "namespace", "cmd_vel_topic", "arm_topic", "joint_states_topic", "odom_topic", "human_topic")
-    cfg = from_file_and_args(BridgeServiceConfig, args.config, "bridge", {k: getattr(args, k) for k in names})
+
+
+def run(args: argparse.Namespace, parser: argparse.ArgumentParser | None = None) -> int:
+    setup_logging("bridge", args.verbose)
+    cfg = config_from_args(BridgeServiceConfig, args, "bridge", parser)
     core = serve(cfg, transport_from_args(args, "bridge"))
     log.info("bridge counters: %s", core.counters.as_map())
     return 0
+
+
+def main(argv=None) -> int:
+    p = service_parser("darc bridge", __doc__.splitlines()[0])
+    add_args(p)
+    return run(p.parse_args(argv), p)

@@ -1,10 +1,26 @@
-"""The planner's control step without the network: reference windows and their fallbacks."""
+"""The planner's control step without the network: reference windows and their fallbacks,
+the inputs they come from, the sources' health and :class:`ControlStep`, one robot state ->
+one command. The service (``services/planner/service.py``) only wires it to Zenoh."""
 
 from __future__ import annotations
 
+import logging
+import threading
+import time
+from concurrent.futures import Future
+from typing import TYPE_CHECKING, Callable, NamedTuple
+
 import numpy as np
 
+from services.domain.candidates import CandidateSet
+from services.domain.errors import DarcValueError
 from services.domain.robot import NPOSE
+
+if TYPE_CHECKING:
+    from services.planner.core import Planner
+    from services.planner.prefetch import CandidatePrefetch
+
+log = logging.getLogger(__name__)
 
 
 def window_from_poses(observed: np.ndarray, poses: np.ndarray, H: int) -> np.ndarray:
@@ -26,3 +42,267 @@ def window_constant_velocity(human: list[dict], H: int) -> np.ndarray | None:
     r = human[-1]["pose"]
     v = (r - human[-2]["pose"]) / max(1, human[-1]["step"] - human[-2]["step"]) if len(human) == 2 else np.zeros(NPOSE)
     return r[None] + np.arange(H + 1)[:, None] * v[None]
+
+
+# ---------------------------------------------------------------------------- inputs
+class Inputs:
+    """The reference inputs: the forecast of each of the last ``keep`` steps and the last two
+    observed human poses, each stamped with its arrival time (``clock``, s). Fed by the
+    subscription threads (:meth:`on_forecast`, :meth:`on_human`), read by the control step and
+    the plan queries."""
+
+    def __init__(self, clock: Callable[[], float] = time.monotonic, keep: int = 50):
+        self.clock, self.keep = clock, keep
+        self.cv = threading.Condition()
+        self._forecasts: dict[int, tuple[float, dict]] = {}
+        self._latest: dict | None = None
+        self._human: list[tuple[float, dict]] = []
+
+    def on_forecast(self, msg: dict) -> None:
+        """A forecast message (step, observed (6,), poses (n, 6), ...)."""
+        k = msg["step"]
+        with self.cv:
+            self._forecasts[k] = (self.clock(), msg)
+            for old in [s for s in self._forecasts if s < k - self.keep]:
+                del self._forecasts[old]
+            if self._latest is None or k >= self._latest["step"]:
+                self._latest = msg
+            self.cv.notify_all()
+
+    def on_human(self, msg: dict) -> None:
+        """A human_pose message (step, t, pose (6,))."""
+        with self.cv:
+            self._human = (self._human + [(self.clock(), msg)])[-2:]
+            self.cv.notify_all()
+
+    def latest_forecast(self) -> dict | None:
+        """The forecast of the highest step received (the plan queries' default reference)."""
+        with self.cv:
+            return self._latest
+
+    def human_poses(self) -> list[dict]:
+        """The last (up to) two human_pose messages, oldest first."""
+        with self.cv:
+            return [m for _, m in self._human]
+
+    def wait_forecast(self, step: int, timeout: float, stopping: Callable[[], bool] = lambda: False,
+                      alive: threading.Event | None = None) -> dict | None:
+        """The forecast of ``step``; None after ``timeout`` s (monotonic clock), when
+        ``stopping()``, or at once while ``alive`` (the predictor's liveliness) is cleared."""
+        end = time.monotonic() + timeout
+        with self.cv:
+            while step not in self._forecasts:
+                left = end - time.monotonic()
+                if left <= 0 or stopping() or (alive is not None and not alive.is_set()):
+                    return None
+                self.cv.wait(min(left, 0.05))
+            return self._forecasts[step][1]
+
+    def drop_before(self, t: float) -> None:
+        """Forget every input received before ``t`` (``clock`` time): a previous episode's."""
+        with self.cv:
+            self._forecasts = {k: v for k, v in self._forecasts.items() if v[0] >= t}
+            self._human = [h for h in self._human if h[0] >= t]
+            self._latest = self._forecasts[max(self._forecasts)][1] if self._forecasts else None
+
+
+# ---------------------------------------------------------------------------- health
+_EFFECT = {"predictor": ("constant-velocity reference", "planning on forecasts again"),
+           "sampler": ("planning without pose optimisation", "pose optimisation resumed")}
+
+
+class SourceHealth:
+    """Why the planner is degraded, by source ('predictor', 'sampler'). A failed use of a
+    source (control step, speculative draw or plan query) sets its reason; the next use that
+    works clears it. Thread-safe."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._why: dict[str, str] = {}
+
+    def report(self, source: str, error: str = "") -> None:
+        """One use of ``source``: failed with ``error``, or worked (``error`` empty)."""
+        if source not in _EFFECT:
+            raise DarcValueError(f"source: expected one of {sorted(_EFFECT)} but found {source!r}")
+        with self._lock:
+            was = source in self._why
+            if error:
+                self._why[source] = error
+            else:
+                self._why.pop(source, None)
+        if error and not was:
+            log.warning("%s unavailable, %s: %s", source, _EFFECT[source][0], error)
+        elif was and not error:
+            log.info("%s back: %s", source, _EFFECT[source][1])
+
+    def failing(self, source: str) -> bool:
+        with self._lock:
+            return source in self._why
+
+    def reasons(self) -> dict[str, str]:
+        """{source: reason} of the sources failing now (empty when ok)."""
+        with self._lock:
+            return dict(self._why)
+
+    def status(self) -> str:
+        """'' when ok, else 'source: reason' for each failing source, joined by '; '."""
+        return "; ".join(f"{s}: {why}" for s, why in sorted(self.reasons().items()))
+
+
+# ---------------------------------------------------------------------------- the step
+class StepResult(NamedTuple):
+    """One state's outcome. command : the command message fields (step, t, u (9,),
+    theta_bar (8,), J_star, method, degraded, note, timings[, candidates (N, 8),
+    J_candidates (N,)]) or None. reasons : {source: why} that degraded this step. notes : the
+    parts of the command's ``note``. timings : ms per stage. reject : (reason, message) for the
+    shell to count when there is no command, else None. theta0 : (8,) the state's
+    configuration [phi, q2..q8]."""
+
+    command: dict | None
+    reasons: dict
+    notes: list
+    timings: dict
+    reject: tuple | None
+    theta0: np.ndarray
+
+
+def theta0_of(state: dict) -> np.ndarray:
+    """theta0 : (8,) = [phi, q2..q8] of a robot_state message (base (3,) = [x, y, phi], arm (7,))."""
+    return np.concatenate([[state["base"][2]], state["arm"]])
+
+
+def _done(value) -> Future:
+    fut: Future = Future()
+    fut.set_result(value)
+    return fut
+
+
+class ControlStep:
+    """The planner's control step, Algorithm 1 around its inputs; no network.
+
+    For each robot_state (:meth:`step`): reject it if stale, draw its candidates (``prefetch``
+    or the planner's generator), wait up to ``forecast_timeout`` s for the forecast of its step,
+    build the window ``[r(k), forecast(k+1..k+H)]`` (constant-velocity extrapolation of the
+    last two human poses without a forecast), plan, and build the command; after it is
+    published, start the speculative draw of the next step. The sources' health
+    (:attr:`health`) is what the service's health reports (:meth:`status`).
+
+    A state older than the last one seen is stale, unless ``new_episode_gap`` s (``clock``)
+    passed without states: then it starts a new episode (the simulator restarted) and the
+    inputs of the old one are dropped. :meth:`step` runs on one thread (the state
+    subscription's worker); the inputs and the health take any thread.
+    """
+
+    def __init__(self, planner: Planner, prefetch: CandidatePrefetch | None = None, *,
+                 health: SourceHealth | None = None, forecast_timeout: float = 2.0,
+                 publish_candidates: bool = False, predictor_alive: threading.Event | None = None,
+                 stopping: Callable[[], bool] = lambda: False, new_episode_gap: float = 1.0,
+                 clock: Callable[[], float] = time.monotonic):
+        self.planner, self.prefetch = planner, prefetch
+        self.health = health if health is not None else SourceHealth()
+        self.inputs = Inputs(clock)
+        self.forecast_timeout, self.publish_candidates = forecast_timeout, publish_candidates
+        self.predictor_alive, self.stopping = predictor_alive, stopping
+        self.new_episode_gap, self.clock = new_episode_gap, clock
+        self.episodes = 0
+        self._last: tuple[int, float] | None = None  # (step, clock time) of the last state taken
+
+    # the shell's subscriptions, plan queries and health
+    def on_forecast(self, msg: dict) -> None:
+        self.inputs.on_forecast(msg)
+
+    def on_human(self, msg: dict) -> None:
+        self.inputs.on_human(msg)
+
+    def latest_forecast(self) -> dict | None:
+        return self.inputs.latest_forecast()
+
+    def status(self) -> str:
+        """'' when ok, else why the planner is degraded (see :meth:`SourceHealth.status`)."""
+        return self.health.status()
+
+    def step(self, state: dict, publish: Callable[[dict], None] | None = None) -> StepResult:
+        """One robot_state message -> :class:`StepResult`; ``publish(command)`` is called
+        before the next step's speculative draw starts."""
+        stale = self._admit(state["step"])
+        if stale:
+            return StepResult(None, {}, [], {}, ("stale", stale), theta0_of(state))
+        res = self._gather_and_decide(state)
+        if res.command is not None:
+            if publish is not None:
+                publish(res.command)
+            if self.prefetch is not None:
+                self.prefetch.after_command(state["step"], res.theta0, res.command["u"])
+        return res
+
+    def decide(self, state: dict, forecast: dict | None, human: list[dict], candidates: CandidateSet | None,
+               timings: dict | None = None) -> StepResult:
+        """The step on given inputs: ``forecast`` of this step or None, ``human`` the last
+        (up to two) human_pose messages, ``candidates`` this step's draw or None (the planner
+        draws if it wants one). ``timings`` (ms) are appended to the planner's."""
+        k, theta0 = state["step"], theta0_of(state)
+        win, notes, reasons = self._window(k, forecast, human)
+        if win is None:
+            return StepResult(None, reasons, notes, dict(timings or {}),
+                              ("no_reference", f"state {k}: no forecast and no human pose yet; no command"), theta0)
+        self.planner.step = k
+        res = self.planner.plan(theta0, state["base"][:2], win, pregenerated=candidates)
+        if res.fallback and self.health.failing("sampler"):
+            notes.append(res.note)
+            reasons["sampler"] = res.note
+        ms = {name: v * 1e3 for name, v in res.timings.items()} | (timings or {})
+        cmd = {"step": k, "t": state["t"], "u": res.u, "theta_bar": res.theta_bar,
+               "J_star": float(res.J_star[res.index]), "method": self.planner.config.method,
+               "degraded": bool(reasons), "note": "; ".join(notes), "timings": ms}
+        if self.publish_candidates:
+            cmd["candidates"], cmd["J_candidates"] = res.candidates, res.J_star
+        return StepResult(cmd, reasons, notes, ms, None, theta0)
+
+    # ------------------------------------------------------------------ parts of a step
+    def _admit(self, k: int) -> str:
+        """'' if state ``k`` is to be planned, else why it is stale."""
+        now = self.clock()
+        if self._last is not None and k < self._last[0]:
+            idle = now - self._last[1]
+            if idle < self.new_episode_gap:
+                return (f"state {k}: expected step >= {self._last[0]} (the last one planned), or a new episode after "
+                        f">= {self.new_episode_gap} s without states, but found step {k} after {idle:.3f} s")
+            log.info("state %d after %.1f s without states (last step %d): new episode", k, idle, self._last[0])
+            self.inputs.drop_before(now - idle / 2)
+            self.episodes += 1
+        elif self._last is None:
+            self.episodes += 1
+        self._last = (k, now)
+        return ""
+
+    def _gather_and_decide(self, state: dict) -> StepResult:
+        """Candidates drawn while the forecast is on its way, then :meth:`decide`."""
+        k, t0 = state["step"], time.perf_counter()
+        queue = {"queue": (time.monotonic() - state["_t_recv"]) * 1e3} if "_t_recv" in state else {}
+        fut = self._draw(k, theta0_of(state))
+        fc = self.inputs.wait_forecast(k, self.forecast_timeout, self.stopping, self.predictor_alive)
+        t1 = time.perf_counter()
+        human = self.inputs.human_poses()
+        cs = fut.result() if fut is not None else None
+        t2 = time.perf_counter()
+        waits = {"wait_forecast": (t1 - t0) * 1e3, "wait_candidates": (t2 - t1) * 1e3, **queue}
+        return self.decide(state, fc, human, cs, waits)
+
+    def _draw(self, k: int, theta0: np.ndarray) -> Future | None:
+        """Step k's candidate draw (None when it has none): from ``prefetch``, or now."""
+        if self.prefetch is not None:
+            return self.prefetch.for_state(k, theta0)
+        return _done(self.planner.candidate_set(theta0, k)) if self.planner.wants_candidates(k) else None
+
+    def _window(self, k: int, forecast: dict | None, human: list[dict]) -> tuple[np.ndarray | None, list, dict]:
+        """(window (H+1, 6) or None, notes, degraded reasons) of step k; reports the predictor."""
+        H = self.planner.config.H
+        if forecast is not None:
+            self.health.report("predictor")
+            return window_from_forecast(forecast, H), [], {}
+        absent = self.predictor_alive is not None and not self.predictor_alive.is_set()
+        why = f"no forecast of step {k} " + ("(liveliness token absent)" if absent else f"within {self.forecast_timeout} s")
+        self.health.report("predictor", why)
+        win = window_constant_velocity(human, H)
+        notes = ["predictor unavailable: constant-velocity extrapolation"] if win is not None else []
+        return win, notes, {"predictor": why}

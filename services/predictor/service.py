@@ -17,14 +17,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from proto import keys
-from services.runtime.config import from_file_and_args
+from services.runtime.config import add_service_args, config_from_args, service_parser, setup_logging
 from services.domain.robot import FetchModel
 from services.runtime.service import Service
 from services.runtime.transport import TransportConfig, add_transport_args, transport_from_args
 from services.domain import cost, human
 from services.domain.human import Disturbance
 from services.predictor.forecast import BACKENDS, make_predictor
-from services.domain.scenario import initial_ee, scenario_human
+from services.domain.scenario import SCENARIOS, initial_ee, scenario_human
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +47,12 @@ class PredictorConfig:
     def __post_init__(self):
         if self.backend not in BACKENDS:
             raise ValueError(f"backend: expected one of {list(BACKENDS)} but found {self.backend!r}")
+        if self.scenario not in SCENARIOS:
+            raise ValueError(f"scenario: expected one of {list(SCENARIOS)} but found {self.scenario!r}")
+        for name in ("steps", "horizon", "history"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"{name}: expected an integer >= 1 but found {v!r}")
 
 
 def build_predictor(cfg: PredictorConfig):
@@ -75,20 +81,25 @@ def serve(cfg: PredictorConfig, transport: TransportConfig) -> None:
         svc.run()
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="darc predictor", description=__doc__.splitlines()[0])
-    p.add_argument("--config", help="TOML file with a [predictor] table")
-    p.add_argument("--robot")
-    p.add_argument("--backend", choices=BACKENDS)
-    p.add_argument("--scenario", choices=("A", "B"))
-    p.add_argument("--steps", type=int)
-    p.add_argument("--horizon", type=int)
-    p.add_argument("-v", "--verbose", action="store_true")
+def add_args(p: argparse.ArgumentParser) -> None:
+    """The predictor's flags (config fields default to SUPPRESS: only typed flags override the file)."""
+    add_service_args(p, "predictor")
+    p.add_argument("--robot", help="robot key prefix (default fetch)")
+    p.add_argument("--backend", choices=BACKENDS, help="forecast source (default nominal: the known path)")
+    p.add_argument("--scenario", choices=SCENARIOS, help="the known path of 'nominal' (the simulator's scenario)")
+    p.add_argument("--steps", type=int, help="episode length of the known path (the simulator's steps)")
+    p.add_argument("--horizon", type=int, help="poses per forecast for 'nominal' (the LSTM always gives 6)")
     add_transport_args(p)
-    args = p.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(asctime)s predictor %(levelname)s %(message)s")
-    over = {k: getattr(args, k) for k in ("robot", "backend", "scenario", "steps", "horizon")}
-    cfg = from_file_and_args(PredictorConfig, args.config, "predictor", over)
+
+
+def run(args: argparse.Namespace, parser: argparse.ArgumentParser | None = None) -> int:
+    setup_logging("predictor", args.verbose)
+    cfg = config_from_args(PredictorConfig, args, "predictor", parser)
     serve(cfg, transport_from_args(args, "predictor"))
     return 0
+
+
+def main(argv=None) -> int:
+    p = service_parser("darc predictor", __doc__.splitlines()[0])
+    add_args(p)
+    return run(p.parse_args(argv), p)

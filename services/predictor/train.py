@@ -1,5 +1,5 @@
 """Train the forecasting LSTM and ship it:
-``python -m services.predictor.train --paths N --epochs E --seed S --out models/lstm``.
+``darc train lstm --paths N --epochs E --seed S --out models/lstm``.
 
 Data: N random human paths (:func:`services.predictor.paths.training_paths`, 500 poses each,
 eta uniform in [0, 0.8], A and B held out) split 90/10 into train/validation paths, cut into all
@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import platform
-import sys
 import time
 
 import torch
@@ -19,19 +18,33 @@ from services.predictor.lstm import HIDDEN, make_windows, save_model, train
 from services.predictor.paths import DESIGN_WAYPOINTS, ETA_RANGE, HOLDOUT_MARGIN, training_paths
 
 
+def add_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--paths", type=int, default=400, help="random training paths (500 poses each)")
+    p.add_argument("--epochs", type=int, default=30)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--batch", type=int, default=256)
+    p.add_argument("--val-frac", type=float, default=0.1)
+    p.add_argument("--time-budget", type=float, default=None, help="stop after the epoch exceeding this many s")
+    p.add_argument("--out", default="models/lstm")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def retrain_command(args: argparse.Namespace) -> str:
+    """The command that reproduces this training run, every flag spelled out (for the card)."""
+    flags = [f"--{k.replace('_', '-')} {v}" for k, v in sorted(vars(args).items())
+             if v is not None and not isinstance(v, bool) and not callable(v) and k not in ("command", "model", "verbose")]
+    return "darc train lstm " + " ".join(flags)
+
+
 def train_main(argv: list[str] | None = None) -> dict:
-    ap = argparse.ArgumentParser(prog="python -m services.predictor.train", description=__doc__)
-    ap.add_argument("--paths", type=int, default=400, help="random training paths (500 poses each)")
-    ap.add_argument("--epochs", type=int, default=30)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--lr", type=float, default=1e-3)
-    ap.add_argument("--batch", type=int, default=256)
-    ap.add_argument("--val-frac", type=float, default=0.1)
-    ap.add_argument("--time-budget", type=float, default=None, help="stop after the epoch exceeding this many s")
-    ap.add_argument("--out", default="models/lstm")
-    ap.add_argument("--no-progress", action="store_true")
-    args = ap.parse_args(argv)
-    cmd = "python -m services.predictor.train " + " ".join(argv if argv is not None else sys.argv[1:])
+    ap = argparse.ArgumentParser(prog="darc train lstm", description=__doc__)
+    add_args(ap)
+    return run(ap.parse_args(argv))
+
+
+def run(args: argparse.Namespace) -> dict:
+    cmd = retrain_command(args)
     torch.set_num_threads(1)
     t0 = time.time()
     paths, etas = training_paths(args.paths, args.seed)

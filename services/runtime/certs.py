@@ -73,15 +73,23 @@ def generate(out: str | Path, names=IDENTITIES, days: int = 365) -> Path:
     return out
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="darc certs", description=__doc__.splitlines()[0])
-    p.add_argument("--out", default="deploy/secure/certs")
-    p.add_argument("--days", type=int, default=365)
-    p.add_argument("names", nargs="*", default=list(IDENTITIES), help="identities (common names)")
-    a = p.parse_args(argv)
+def add_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", default="deploy/secure/certs", help="output folder (default deploy/secure/certs)")
+    p.add_argument("--days", type=int, default=365, help="validity in days (default 365)")
+    p.add_argument("names", nargs="*", default=list(IDENTITIES),
+                   help=f"identities (common names); default all: {', '.join(IDENTITIES)}")
+
+
+def run(a: argparse.Namespace) -> int:
     out = generate(a.out, a.names, a.days)
     print(f"wrote a test CA and {len(a.names)} certificates ({', '.join(a.names)}) to {out}")
     return 0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="darc certs", description=__doc__.splitlines()[0])
+    add_args(p)
+    return run(p.parse_args(argv))
 
 
 if __name__ == "__main__":

@@ -64,6 +64,9 @@ class Service:
         self.rejected: Counter = Counter()
         self.last_error = ""
         self.degraded_reason = ""
+        self.status: Callable[[], str] | None = None
+        """Set by a service whose pure core tracks its own state: returns the degraded reason
+        ("" when ok); health reads it instead of ``degraded_reason``."""
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -95,13 +98,14 @@ class Service:
             self.msgs_out += 1
 
     def health(self) -> dict:
+        reason = self.status() if self.status is not None else self.degraded_reason
         with self._lock:
             return {
                 "v": SCHEMA_VERSION, "kind": "health", "service": self.name, "version": self.version,
                 "uptime_s": time.monotonic() - self.t0, "msgs_in": self.msgs_in, "msgs_out": self.msgs_out,
                 "rejected": sum(self.rejected.values()),
                 "rejected_by_reason": {k: float(v) for k, v in self.rejected.items()},
-                "last_error": self.last_error, "state": "degraded" if self.degraded_reason else "ok",
+                "last_error": self.last_error, "state": "degraded" if reason else "ok",
             }
 
     def _on_health(self, query: zenoh.Query) -> None:

@@ -16,7 +16,7 @@ from pathlib import Path
 import zenoh
 
 #: Loopback ports of the embedded default, one per service.
-DEFAULT_PORTS = {"simulator": 7451, "predictor": 7452, "sampler": 7453, "planner": 7454, "bridge": 7455,
+DEFAULT_PORTS = {"simulator": 7451, "predictor": 7452, "sampler": 7453, "planner": 7454, "bridge": 7455, "viz": 7456,
                  "client": 0}
 
 
@@ -102,7 +102,7 @@ def add_transport_args(p: argparse.ArgumentParser) -> None:
                    help="endpoint to listen on (repeatable)")
     g.add_argument("--mode", choices=("peer", "client"), default="peer")
     g.add_argument("--zenoh-config", default=None, metavar="FILE", help="Zenoh JSON5 configuration file")
-    g.add_argument("--multicast", action="store_true", help="enable multicast scouting (off by default)")
+    g.add_argument("--multicast", action="store_true", default=False, help="enable multicast scouting (off by default)")
     g.add_argument("--secure", default=None, metavar="CERTS_DIR",
                    help="secure profile: mutual TLS with certificates from 'darc certs' + access control")
 

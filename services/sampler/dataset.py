@@ -52,18 +52,26 @@ def load_dataset(path: str | Path) -> dict:
         return {k: z[k] for k in z.files}
 
 
+def add_args(p) -> None:
+    p.add_argument("--samples", type=int, required=True, help="number of (theta0, theta, s) triples")
+    p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    p.add_argument("--perturb", type=float, default=0.1, help="std (rad) of theta - theta0 (default 0.1)")
+    p.add_argument("--out", required=True, help="output .npz file")
+
+
+def run(a) -> int:
+    if a.samples < 1:
+        raise DarcValueError(f"--samples: expected an integer >= 1 but found {a.samples}")
+    path = save_dataset(a.out, make_dataset(a.samples, a.seed, a.perturb))
+    print(f"wrote {a.samples} triples (seed {a.seed}, perturbation std {a.perturb} rad) to {path}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """``darc dataset cvae --samples N --seed S [--perturb 0.1] --out FILE.npz``."""
     import argparse
 
     p = argparse.ArgumentParser(prog="darc dataset cvae", description="CVAE training triples (theta0, theta, s)")
-    p.add_argument("--samples", type=int, required=True)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--perturb", type=float, default=0.1, help="std (rad) of theta - theta0")
-    p.add_argument("--out", required=True)
-    a = p.parse_args(argv)
-    if a.samples < 1:
-        p.error(f"--samples: expected >= 1 but found {a.samples}")
-    path = save_dataset(a.out, make_dataset(a.samples, a.seed, a.perturb))
-    print(f"wrote {a.samples} triples (seed {a.seed}, perturbation std {a.perturb} rad) to {path}")
-    return 0
+    add_args(p)
+    return run(p.parse_args(argv))
+

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from proto import keys
-from services.runtime.config import from_file_and_args
+from services.runtime.config import add_service_args, config_from_args, service_parser, setup_logging
 from services.domain.robot import FetchModel
 from services.runtime.service import Service
 from services.runtime.transport import TransportConfig, add_transport_args, transport_from_args
@@ -59,16 +59,25 @@ def serve(cfg: SamplerConfig, transport: TransportConfig) -> None:
         svc.run()
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="darc sampler", description=__doc__.splitlines()[0])
-    p.add_argument("--config", help="TOML file with a [sampler] table")
-    p.add_argument("--robot")
-    p.add_argument("--generator", choices=GENERATORS)
-    p.add_argument("-v", "--verbose", action="store_true")
+def add_args(p: argparse.ArgumentParser) -> None:
+    """The sampler's flags (config fields default to SUPPRESS: only typed flags override the file)."""
+    add_service_args(p, "sampler")
+    p.add_argument("--robot", help="robot key prefix (default fetch)")
+    p.add_argument("--generator", choices=GENERATORS,
+                   help="candidates: cvae (refined onto the exact pose, default), cvae-raw (the paper's filter) or nullspace")
+    p.add_argument("--k", type=int, help="default candidates per request (default 20)")
+    p.add_argument("--workers", type=int, help="queryable worker threads (default 1)")
     add_transport_args(p)
-    args = p.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(asctime)s sampler %(levelname)s %(message)s")
-    cfg = from_file_and_args(SamplerConfig, args.config, "sampler", {"robot": args.robot, "generator": args.generator})
+
+
+def run(args: argparse.Namespace, parser: argparse.ArgumentParser | None = None) -> int:
+    setup_logging("sampler", args.verbose)
+    cfg = config_from_args(SamplerConfig, args, "sampler", parser)
     serve(cfg, transport_from_args(args, "sampler"))
     return 0
+
+
+def main(argv=None) -> int:
+    p = service_parser("darc sampler", __doc__.splitlines()[0])
+    add_args(p)
+    return run(p.parse_args(argv), p)

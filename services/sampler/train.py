@@ -1,11 +1,10 @@
-"""Train the CVAE and ship it: ``python -m services.sampler.train --samples N --epochs E
+"""Train the CVAE and ship it: ``darc train cvae --samples N --epochs E
 --seed S --out models/cvae``. Writes ``cvae.pt`` and ``card.json`` (checkpointed each epoch)."""
 
 from __future__ import annotations
 
 import argparse
 import platform
-import sys
 import time
 
 import torch
@@ -14,23 +13,37 @@ from services.sampler.cvae import CVAE, save_model, train
 from services.sampler.dataset import make_dataset
 
 
-def train_main(argv: list[str] | None = None) -> dict:
-    ap = argparse.ArgumentParser(prog="python -m services.sampler.train", description=__doc__)
-    ap.add_argument("--samples", type=int, default=200_000)
-    ap.add_argument("--epochs", type=int, default=50)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--perturb", type=float, default=0.1, help="std (rad) of theta - theta0")
-    ap.add_argument("--lambda-kl", type=float, default=1e-3)
-    ap.add_argument("--lambda-pose", type=float, default=1.0)
-    ap.add_argument("--lr", type=float, default=1e-4)
-    ap.add_argument("--batch", type=int, default=64)
-    ap.add_argument("--encoder-input", choices=("delta", "absolute"), default="delta",
+def add_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--samples", type=int, default=200_000)
+    p.add_argument("--epochs", type=int, default=50)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--perturb", type=float, default=0.1, help="std (rad) of theta - theta0")
+    p.add_argument("--lambda-kl", type=float, default=1e-3)
+    p.add_argument("--lambda-pose", type=float, default=1.0)
+    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--encoder-input", choices=("delta", "absolute"), default="delta",
                     help="theta given to the encoder relative to theta0 (default) or absolute")
-    ap.add_argument("--time-budget", type=float, default=None, help="stop after the epoch exceeding this many s")
-    ap.add_argument("--out", default="models/cvae")
-    ap.add_argument("--no-progress", action="store_true")
-    args = ap.parse_args(argv)
-    cmd = "python -m services.sampler.train " + " ".join(argv if argv is not None else sys.argv[1:])
+    p.add_argument("--time-budget", type=float, default=None, help="stop after the epoch exceeding this many s")
+    p.add_argument("--out", default="models/cvae")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def retrain_command(args: argparse.Namespace) -> str:
+    """The command that reproduces this training run, every flag spelled out (for the card)."""
+    flags = [f"--{k.replace('_', '-')} {v}" for k, v in sorted(vars(args).items())
+             if v is not None and not isinstance(v, bool) and not callable(v) and k not in ("command", "model", "verbose")]
+    return "darc train cvae " + " ".join(flags)
+
+
+def train_main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(prog="darc train cvae", description=__doc__)
+    add_args(ap)
+    return run(ap.parse_args(argv))
+
+
+def run(args: argparse.Namespace) -> dict:
+    cmd = retrain_command(args)
     torch.set_num_threads(1)
     t0 = time.time()
     data = make_dataset(args.samples, args.seed, args.perturb)

@@ -1,0 +1,164 @@
+"""Statistics of Section 5.2: per-cell summaries with paired tests, the paper's claims, timings.
+
+Every summary is ``{"mean", "std" (ddof 1), "n"}`` over trials (seeds), in the unit of the
+quantity: C_total and its terms in cost units of eq. (20), tracking error in metres, wall time in
+seconds. Tests pair the same seeds of a method and PO-HU(20) (:mod:`experiments.stats`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from experiments.paper_data import METHOD_ORDER
+from experiments.stats import paired_t, sign_flip
+from experiments.table3.grid import cell_key, traj_of
+
+#: Result fields summarised per method (when an episode carries them; the services path has no split).
+TERMS = ("total_cost", "tracking", "control", "pose", "control_tracking_only", "control_pose_only", "total_alt",
+         "tracking_error")
+REFERENCE = "PO-HU"
+PO_METHODS = ("PO-HU", "PO-HU-1", "pPO-HU", "PO-NHU")
+
+
+def mean_std(v) -> dict:
+    """``{"mean", "std", "n"}`` of a (n,) sequence; std with ddof 1 (0 for a single value)."""
+    v = np.asarray(v, dtype=float)
+    return {"mean": float(np.mean(v)), "std": float(np.std(v, ddof=1)) if len(v) > 1 else 0.0, "n": int(len(v))}
+
+
+# ---------------------------------------------------------------------------- Table 3
+def aggregate_table3(specs: list[dict], results: list[dict]) -> dict:
+    """``{cell_key: {method: stats}}`` with a paired test against PO-HU per method.
+
+    ``stats`` holds a :func:`mean_std` per term of :data:`TERMS` present, ``wall_s``,
+    ``pose_changes`` and ``saturated``, and for every method but PO-HU ``vs_PO-HU`` (paired t on
+    C_total, sign-flip p, fraction of seeds below PO-HU) and, when split, ``vs_PO-HU_alt`` (C_alt).
+    """
+    cells: dict[str, dict[str, dict]] = {}
+    for s, r in zip(specs, results):
+        cells.setdefault(cell_key(s), {}).setdefault(s["method"], {})[s["seed"]] = r
+    out = {}
+    for key, by_m in cells.items():
+        ref = by_m.get(REFERENCE)
+        out[key] = {m: _method_stats(by_seed, ref if m != REFERENCE else None) for m, by_seed in by_m.items()}
+    return out
+
+
+def _method_stats(by_seed: dict[int, dict], ref: dict[int, dict] | None) -> dict:
+    """Summaries of one method in one cell; ``ref`` = PO-HU's results by seed, for the paired tests."""
+    seeds = sorted(by_seed)
+    first = by_seed[seeds[0]]
+    st = {t: mean_std([by_seed[k][t] for k in seeds]) for t in TERMS if t in first}
+    st["wall_s"] = mean_std([by_seed[k]["wall_s"] for k in seeds])
+    st["pose_changes"] = mean_std([by_seed[k].get("pose_changes", 0) for k in seeds])
+    st["saturated"] = mean_std([by_seed[k].get("saturated", 0) for k in seeds])
+    if ref is not None:
+        common = [k for k in seeds if k in ref]
+        st["vs_PO-HU"] = _versus(by_seed, ref, common, "total_cost")
+        if "total_alt" in first:
+            st["vs_PO-HU_alt"] = paired_t(*_pairs(by_seed, ref, common, "total_alt"))
+    return st
+
+
+def _pairs(by_seed: dict, ref: dict, common: list[int], term: str) -> tuple[list[float], list[float]]:
+    return [by_seed[k][term] for k in common], [ref[k][term] for k in common]
+
+
+def _versus(by_seed: dict, ref: dict, common: list[int], term: str) -> dict:
+    """Paired t-test, sign-flip p and the fraction of seeds where the method is below the reference."""
+    x, y = _pairs(by_seed, ref, common, term)
+    frac = float(np.mean(np.asarray(x) < np.asarray(y))) if common else float("nan")
+    return {**paired_t(x, y), "sign_flip_p": sign_flip(x, y), "frac_lower": frac}
+
+
+# ---------------------------------------------------------------------------- Table 4
+def aggregate_table4(specs: list[dict], results: list[dict]) -> dict:
+    """``{traj: {str(H): mean_std of the tracking error (m)}}``."""
+    out: dict[str, dict] = {}
+    for s, r in zip(specs, results):
+        out.setdefault(traj_of(s), {}).setdefault(str(s["H"]), []).append(r["tracking_error"])
+    return {t: {H: mean_std(v) for H, v in d.items()} for t, d in out.items()}
+
+
+def table4_claims(t4: dict) -> list[dict]:
+    """Per trajectory: is H = 1 the lowest tracking error, and is it non-decreasing in H?"""
+    out = []
+    for tr, d in t4.items():
+        hs = sorted(d, key=int)
+        means = [d[h]["mean"] for h in hs]
+        out.append({"traj": tr, "H1_lowest": bool(means[0] == min(means)),
+                    "increasing_with_H": bool(all(a <= b for a, b in zip(means, means[1:])))})
+    return out
+
+
+# ---------------------------------------------------------------------------- claims
+def claims(t3: dict, metric: str = "total_cost") -> list[dict]:
+    """The orderings Section 5.2 claims, checked on the cells with all 6 methods.
+
+    ``metric``: 'total_cost' (C_total) or 'total_alt' (C_alt). Each claim:
+    ``{"claim", "paper", "cells_holding", "cells", "holds_in" (sorted keys), "reproduces"}``.
+    """
+    full = {k: r for k, r in t3.items() if all(m in r for m in METHOD_ORDER)}
+
+    def mean(row, m):
+        return row[m][metric]["mean"] if m in row and metric in row[m] else float("nan")
+
+    def lt(a, b):
+        return {k: mean(r, a) < mean(r, b) for k, r in full.items()}
+
+    checks = [
+        ("PO-HU(20) has the lowest mean C_total",
+         {k: all(mean(r, "PO-HU") <= mean(r, m) for m in METHOD_ORDER) for k, r in full.items()}),
+        ("every pose-optimising method (PO-HU, PO-HU-1, pPO-HU, PO-NHU) beats both NPO methods",
+         {k: max(mean(r, m) for m in PO_METHODS) < min(mean(r, "NPO-HU"), mean(r, "NPO-NHU")) for k, r in full.items()}),
+        ("PO-HU < NPO-HU (pose optimisation helps)", lt("PO-HU", "NPO-HU")),
+        ("PO-HU < PO-NHU (human uncertainty helps with pose optimisation)", lt("PO-HU", "PO-NHU")),
+        ("NPO-HU < NPO-NHU (human uncertainty helps without pose optimisation)", lt("NPO-HU", "NPO-NHU")),
+        ("NPO-NHU has the highest mean C_total",
+         {k: all(mean(r, "NPO-NHU") >= mean(r, m) for m in METHOD_ORDER) for k, r in full.items()}),
+        ("PO-HU(1) < NPO-HU", lt("PO-HU-1", "NPO-HU")),
+        ("pPO-HU < NPO-HU", lt("pPO-HU", "NPO-HU")),
+        ("PO-HU(20) < PO-HU(1)", lt("PO-HU", "PO-HU-1")),
+        ("PO-HU(20) < pPO-HU", lt("PO-HU", "pPO-HU")),
+    ]
+    out = [_claim(name, "all 16 cells", per_cell) for name, per_cell in checks]
+    nk = {k: mean(r, "PO-HU") < mean(full[pk], "PO-HU") for k, r, pk in _known_vs_forecast(full)}
+    out.append(_claim("known path (N) cheaper than LSTM forecast (P), PO-HU", "all 8 pairs", nk))
+    return out
+
+
+def _known_vs_forecast(full: dict):
+    """(N cell key, its row, the matching P cell key) for every N cell whose P cell is present."""
+    for k, r in full.items():
+        tr, q, eta = k.split("|")
+        pk = f"{tr[0]}_P|{q}|{eta}"
+        if tr.endswith("_N") and pk in full:
+            yield k, r, pk
+
+
+def _claim(name: str, paper: str, per_cell: dict[str, bool]) -> dict:
+    ok = [k for k, v in per_cell.items() if v]
+    return {"claim": name, "paper": paper, "cells_holding": len(ok), "cells": len(per_cell),
+            "holds_in": sorted(ok), "reproduces": bool(per_cell) and len(ok) == len(per_cell)}
+
+
+# ---------------------------------------------------------------------------- timing
+def timing(specs: list[dict], results: list[dict], steps: int, workers: int, episodes_run: int,
+           wall_s: float) -> dict:
+    """Mean wall time (s) per episode by method and mode (P / N), and the projected full Table 3.
+
+    The projection scales to 100 trials x 8 cells per mode per method at 500 steps (linear in
+    steps); nan unless every method ran in both modes. ``episodes_run`` of them ran in ``wall_s``.
+    """
+    per: dict[str, dict[str, list[float]]] = {}
+    for s, r in zip(specs, results):
+        per.setdefault(s["method"], {}).setdefault("N" if s["predictor"] == "nominal" else "P", []).append(r["wall_s"])
+    per_m = {m: {k: float(np.mean(v)) for k, v in d.items()} for m, d in per.items()}
+    scale = 500.0 / steps
+    proj = sum(800 * scale * t for d in per_m.values() for t in d.values())
+    if len(per_m) < len(METHOD_ORDER) or any(len(d) < 2 for d in per_m.values()):
+        proj = float("nan")
+    return {"per_episode_s": per_m, "projected_full_table3_s": proj, "workers_for_projection": max(1, workers),
+            "episodes_run": episodes_run,
+            "episodes_per_s": episodes_run / wall_s if episodes_run and wall_s > 0 else float("nan"),
+            "table3_wall_s": wall_s, "projected_full_table4_extra_episodes": 4 * 3 * 100}

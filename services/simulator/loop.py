@@ -1,0 +1,192 @@
+"""The simulator's episode loop as an object (no Zenoh here): which command is applied at each
+step, the deadman, missed steps, state -> command latency and the episode summary.
+
+One step k of :class:`EpisodeLoop`, as the service drives it::
+
+    obs = loop.observe()        # state k, human r(k); records when state k was published
+    ...publish obs...
+    loop.wait_answer(stopping)  # lockstep only: until the command answering k is in (or timeout)
+    loop.advance()              # decide what is applied at step k and apply it
+
+and, from any thread, ``loop.receive(cmd)`` for every command that arrives. Clocks:
+
+- ``lockstep``: step k applies the command answering step k; when none came within
+  ``cmd_timeout`` it applies zero velocity, counted missed.
+- ``realtime``: each tick applies the newest command if it was received within 2 periods,
+  otherwise zero velocity (deadman); a step whose own answer had not arrived by its tick is
+  counted missed, whatever was applied.
+
+Time comes from ``now`` (default ``time.monotonic``), so a test drives the loop with exact
+times and no sleeping.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from typing import Callable, NamedTuple
+
+import numpy as np
+
+from services.domain.errors import DarcValueError
+from services.domain.robot import NU
+from services.simulator.episode import Simulation
+from services.simulator.plant import RobotState
+
+log = logging.getLogger(__name__)
+
+CLOCKS = ("lockstep", "realtime")
+DEADMAN_PERIODS = 2
+"""Realtime: a command older than this many periods is not applied."""
+
+
+class Observation(NamedTuple):
+    """What the simulator publishes at step k: the robot state, the human pose r(k) (6,) and
+    cost : (3,) the tracking, control and pose terms of eq. (20) of step k-1 (None at k = 0)."""
+
+    step: int
+    t: float
+    state: RobotState
+    human: np.ndarray
+    cost: np.ndarray | None
+
+
+class EpisodeLoop:
+    """Drive one :class:`Simulation` from commands that arrive asynchronously.
+
+    Parameters
+    ----------
+    sim : the simulated world (its ``cfg.steps`` and ``cfg.dt``).
+    clock : 'lockstep' or 'realtime'.
+    period : realtime tick (s); the deadman fires after ``DEADMAN_PERIODS * period``.
+    cmd_timeout : lockstep wait for the command answering a step (s).
+    now : monotonic clock (s) for arrival and publish times.
+
+    A command is a dict as decoded by ``proto`` (kind ``command``): ``step``, ``u`` (9,),
+    ``theta_bar`` (8,), ``method``, optional ``degraded``, ...
+    """
+
+    def __init__(self, sim: Simulation, clock: str = "lockstep", period: float = 0.1, cmd_timeout: float = 10.0,
+                 now: Callable[[], float] = time.monotonic):
+        if clock not in CLOCKS:
+            raise DarcValueError(f"clock: expected one of {list(CLOCKS)} but found {clock!r}")
+        if not period > 0:
+            raise DarcValueError(f"period: expected > 0 s but found {period}")
+        self.sim, self.clock, self.period, self.cmd_timeout, self._now = sim, clock, period, cmd_timeout, now
+        self._cv = threading.Condition()
+        self.latest: dict | None = None  # newest command by step
+        self.latest_recv = 0.0
+        self.received: dict[int, float] = {}  # step -> first arrival of a command answering it
+        self.published: dict[int, float] = {}  # step -> when its state was observed for publishing
+        self.late = 0  # realtime: steps whose answer had not arrived by their tick
+        self.degraded = 0
+        self.method: str | None = None
+        self.commanded = np.full((sim.cfg.steps, NU), np.nan)  # (T, 9) the command each step was given
+        self._reason = ""
+
+    @property
+    def done(self) -> bool:
+        return self.sim.done
+
+    # ------------------------------------------------------------------ inputs
+    def receive(self, cmd: dict, t: float | None = None) -> None:
+        """A command arrived at ``t`` (default now). Thread-safe."""
+        t = self._now() if t is None else t
+        with self._cv:
+            if self.latest is None or cmd["step"] >= self.latest["step"]:
+                self.latest, self.latest_recv = cmd, t
+            self.received.setdefault(cmd["step"], t)
+            self._cv.notify_all()
+
+    def observe(self) -> Observation:
+        """Step k's observation; before the end it also records k's publish time (call it right
+        before publishing). After the last step it gives the end state T (nothing recorded)."""
+        k = self.sim.t
+        st, r = self.sim.observe()
+        if not self.done:
+            self.published[k] = self._now()
+        cost = self.sim.terms[k - 1].copy() if k > 0 else None
+        return Observation(k, k * self.sim.cfg.dt, st, r, cost)
+
+    def _answered(self, step: int) -> bool:
+        return self.latest is not None and self.latest["step"] == step
+
+    def wait_answer(self, stopping: Callable[[], bool] = lambda: False) -> bool:
+        """Lockstep: block until the command answering the current step is in (True), or
+        ``cmd_timeout`` passes or ``stopping()`` (False)."""
+        k = self.sim.t
+        end = self._now() + self.cmd_timeout
+        with self._cv:
+            while not self._answered(k):
+                left = end - self._now()
+                if left <= 0 or stopping():
+                    return False
+                self._cv.wait(min(left, 0.1))
+            return True
+
+    # ------------------------------------------------------------------ the step
+    def decide(self) -> dict | None:
+        """The command to apply at the current step now, or None for zero velocity (lockstep:
+        no answer to this step; realtime: nothing received within 2 periods, the deadman)."""
+        k = self.sim.t
+        with self._cv:
+            if self.clock == "lockstep":
+                return self.latest if self._answered(k) else None
+            if self.latest is None or self._now() - self.latest_recv > DEADMAN_PERIODS * self.period:
+                return None
+            return self.latest
+
+    def advance(self) -> dict | None:
+        """Decide and apply step k (see :meth:`decide`); return the command applied (None: zero
+        velocity). Realtime: the step counts missed when its own answer has not arrived. Raises
+        RuntimeError after the last step."""
+        if self.done:
+            raise RuntimeError(f"episode over: {self.sim.cfg.steps} steps already run")
+        k, cmd = self.sim.t, self.decide()
+        if self.clock == "realtime":
+            with self._cv:
+                self.late += int(k not in self.received)
+        if cmd is None:
+            if self.clock == "lockstep":
+                self._reason = f"no command for step {k} within {self.cmd_timeout} s: zero velocity"
+                log.warning("%s", self._reason)
+            else:
+                self._reason = f"deadman: no command within {DEADMAN_PERIODS} periods: zero velocity"
+            self.sim.apply(None, None)
+            return None
+        self._reason = ""
+        self.method = cmd["method"]
+        self.degraded += int(bool(cmd.get("degraded", False)))
+        self.commanded[k] = cmd["u"]
+        self.sim.apply(cmd["u"], cmd["theta_bar"])
+        return cmd
+
+    def status(self) -> str:
+        """The degraded reason for the service's health: why the last step ran at zero
+        velocity ("" when it applied a command)."""
+        return self._reason
+
+    # ------------------------------------------------------------------ the report
+    def latencies_ms(self) -> np.ndarray:
+        """(n,) state published -> first command answering it received (ms), steps in order."""
+        with self._cv:
+            return np.array([self.received[k] - t for k, t in sorted(self.published.items())
+                             if k in self.received]) * 1e3
+
+    def summary(self) -> dict:
+        """The ``episode`` report: scenario, seed, steps, total_cost, tracking_error,
+        saturated_steps, missed, degraded_steps, done; method and latency_p50_ms /
+        latency_p99_ms when known."""
+        sim = self.sim
+        out = {"scenario": sim.cfg.scenario, "seed": sim.cfg.seed, "steps": sim.t, "total_cost": sim.total_cost(),
+               "tracking_error": sim.tracking_error(), "saturated_steps": sim.saturated,
+               "missed": self.late if self.clock == "realtime" else sim.missed,
+               "degraded_steps": self.degraded, "done": sim.done}
+        if self.method:
+            out["method"] = self.method
+        lat = self.latencies_ms()
+        if len(lat):
+            out["latency_p50_ms"] = float(np.median(lat))
+            out["latency_p99_ms"] = float(np.percentile(lat, 99))
+        return out

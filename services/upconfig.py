@@ -1,0 +1,171 @@
+"""``darc up``'s configuration: every service's dataclass, resolved and validated before any
+process starts.
+
+One path, in this order (later wins):
+1. each service's dataclass defaults;
+2. the ``--config FILE`` tables: ``[episode]`` sets a shared field (scenario, seed, eta, ...)
+   in every service that has it, ``[<service>]`` sets that service's fields;
+3. the ``darc up`` flags the user typed (:data:`SHORTCUTS`: ``--method`` is ``[planner] method``,
+   ``--seed`` is ``[simulator] seed`` and ``[planner] seed``, ...);
+4. rules that follow from the others, applied only to fields nobody set (:func:`_derive`):
+   the planner's drift from the predictor's backend (DESIGN decision 6); in lockstep the planner
+   waits for the sampler and the forecast as long as it takes (30 s); the planner puts its
+   candidates in commands when a viewer records; the simulator waits for every started service.
+
+The resolved tables are written to one TOML file that every service is started with
+(``--config``), so ``darc <service> --config FILE`` by hand runs exactly what ``darc up`` ran;
+``darc up --print-config`` prints that file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib
+
+from services.runtime.config import ConfigError, build, dump, field_names, load_file
+
+CONFIG_CLASSES = {
+    "simulator": "services.simulator.service:SimulatorConfig",
+    "predictor": "services.predictor.service:PredictorConfig",
+    "sampler": "services.sampler.service:SamplerConfig",
+    "planner": "services.planner.service:PlannerServiceConfig",
+    "bridge": "services.bridge.service:BridgeServiceConfig",
+    "viz": "services.viz.service:VizConfig",
+}
+
+SHORTCUTS: dict[str, tuple[str, tuple[tuple[str, str], ...]]] = {
+    # darc up dest: (flag, ((service, field), ...))
+    "robot": ("--robot", tuple((s, "robot") for s in CONFIG_CLASSES)),
+    "scenario": ("--scenario", (("simulator", "scenario"), ("predictor", "scenario"))),
+    "steps": ("--steps", (("simulator", "steps"), ("predictor", "steps"))),
+    "seed": ("--seed", (("simulator", "seed"), ("planner", "seed"))),
+    "eta": ("--eta", (("simulator", "eta"), ("planner", "eta"))),
+    "horizon": ("--horizon", (("planner", "H"),)),
+    "q": ("--q", (("simulator", "q_weight"), ("planner", "q_weight"))),
+    "method": ("--method", (("planner", "method"),)),
+    "drift": ("--drift", (("planner", "drift"),)),
+    "speculate": ("--no-speculate", (("planner", "speculate"),)),
+    "backend": ("--backend", (("predictor", "backend"),)),
+    "generator": ("--generator", (("sampler", "generator"),)),
+    "clock": ("--clock", (("simulator", "clock"),)),
+    "rate": ("--rate", (("simulator", "rate_hz"), ("bridge", "rate_hz"))),
+    "plant": ("--plant", (("simulator", "plant"),)),
+    "trace": ("--trace", (("simulator", "trace"),)),
+    "record": ("--record", (("viz", "record"),)),
+    "spawn": ("--spawn", (("viz", "spawn"),)),
+}
+"""The ``darc up`` flags that set service fields."""
+
+SHARED = ("robot", "scenario", "steps", "seed", "eta", "q_weight", "dt", "alpha")
+"""Fields that every service of one episode must agree on."""
+
+LOCKSTEP_WAIT_S = 30.0
+"""Lockstep planner waits for the sampler and the forecast (a loaded machine must not change
+the result); realtime keeps the planner's own short waits and degrades instead."""
+
+
+def config_class(service: str):
+    mod, name = CONFIG_CLASSES[service].split(":")
+    return getattr(importlib.import_module(mod), name)
+
+
+class _Tables:
+    """Raw values per service with where each came from (for error messages)."""
+
+    def __init__(self, services: tuple[str, ...]):
+        self.services = services
+        self.values: dict[str, dict] = {s: {} for s in services}
+        self.origin: dict[tuple[str, str], str] = {}
+
+    def set(self, service: str, field: str, value, origin: str) -> None:
+        if service in self.values:
+            self.values[service][field] = value
+            self.origin[(service, field)] = origin
+
+    def is_set(self, service: str, field: str) -> bool:
+        return field in self.values.get(service, {})
+
+    def get(self, service: str, field: str):
+        if self.is_set(service, field):
+            return self.values[service][field]
+        return getattr(config_class(service), field)  # the dataclass default
+
+
+def _from_file(t: _Tables, path: str | None) -> None:
+    data = load_file(path)
+    known = set(CONFIG_CLASSES) | {"episode"}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ConfigError(f"--config {path}: expected tables among {sorted(known)} but found [{unknown[0]}]")
+    for key, value in data.get("episode", {}).items():
+        targets = [s for s in t.services if key in field_names(config_class(s))]
+        if not targets:
+            raise ConfigError(f"--config {path} [episode] {key}: expected a field of some service but found none")
+        for s in targets:
+            t.set(s, key, value, f"{path} [episode] {key}")
+    for s in t.services:
+        table = data.get(s, {})
+        if not isinstance(table, dict):
+            raise ConfigError(f"--config {path} [{s}]: expected a table but found {type(table).__name__}")
+        for key, value in table.items():
+            t.set(s, key, value, f"{path} [{s}] {key}")
+
+
+def _from_flags(t: _Tables, a: argparse.Namespace) -> None:
+    for dest, (flag, targets) in SHORTCUTS.items():
+        if hasattr(a, dest):
+            for s, field in targets:
+                t.set(s, field, getattr(a, dest), flag)
+
+
+def _derive(t: _Tables, a: argparse.Namespace) -> None:
+    if "planner" in t.services and not t.is_set("planner", "drift"):
+        from services.planner.core import default_drift
+
+        t.set("planner", "drift", default_drift(t.get("predictor", "backend")), "the predictor's backend")
+    lockstep = "simulator" in t.services and t.get("simulator", "clock") == "lockstep"
+    for field in ("sampler_timeout", "forecast_timeout"):
+        if lockstep and not t.is_set("planner", field):
+            t.set("planner", field, LOCKSTEP_WAIT_S, "--clock lockstep")
+    if "viz" in t.services and not t.is_set("planner", "publish_candidates"):
+        t.set("planner", "publish_candidates", True, "--record/--spawn")
+    if "simulator" in t.services and not t.is_set("simulator", "wait_for"):
+        others = [s for s in t.services if s != "simulator"]
+        t.set("simulator", "wait_for", others, "the started services")
+
+
+def _build(t: _Tables) -> dict[str, object]:
+    out = {}
+    for s in t.services:
+        out[s] = build(config_class(s), t.values[s], lambda k, s=s: t.origin.get((s, k), f"[{s}] {k}"))
+    return out
+
+
+def _check_shared(t: _Tables, cfgs: dict[str, object]) -> None:
+    for field in SHARED:
+        seen = [(s, getattr(c, field)) for s, c in cfgs.items() if field in field_names(type(c))]
+        for s, v in seen[1:]:
+            s0, v0 = seen[0]
+            if v != v0:
+                where = lambda svc: t.origin.get((svc, field), f"the default of [{svc}]")  # noqa: E731
+                raise ConfigError(f"{field}: the services of one episode must agree, but {where(s0)} gives "
+                                  f"{v0!r} and {where(s)} gives {v!r} (set it once in [episode])")
+
+
+def resolve(a: argparse.Namespace, services: tuple[str, ...]) -> dict[str, object]:
+    """Every started service's configuration (dataclass instances), validated; raises
+    :class:`ConfigError` naming the flag or file entry that is wrong."""
+    t = _Tables(services)
+    _from_file(t, getattr(a, "config", None))
+    _from_flags(t, a)
+    _derive(t, a)
+    cfgs = _build(t)
+    _check_shared(t, cfgs)
+    return cfgs
+
+
+def render(cfgs: dict[str, object]) -> str:
+    """The resolved configuration as one TOML file (every field of every started service)."""
+    head = "# darc up: the resolved configuration of every service (darc <service> --config THIS_FILE)\n"
+    return head + dump({s: dataclasses.asdict(c) for s, c in cfgs.items()})
