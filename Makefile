@@ -4,14 +4,16 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test install bench clean
+.PHONY: run test install bench clean lock
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
 
-$(STAMP): pyproject.toml | $(BIN)/python
+# Exact versions from requirements.lock, then the package itself without touching them.
+$(STAMP): pyproject.toml requirements.lock | $(BIN)/python
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[test]'
+	$(BIN)/pip install --quiet -r requirements.lock
+	$(BIN)/pip install --quiet --no-deps -e .
 	$(BIN)/rerun analytics disable > /dev/null 2>&1 || true  # no usage data from the Rerun CLI
 	touch $(STAMP)
 
@@ -25,6 +27,13 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/darc bench planner --json
+
+# Regenerate requirements.lock from pyproject.toml's bounded ranges (pip-tools, in a scratch venv).
+lock:
+	rm -rf .lockvenv && $(PY) -m venv .lockvenv && .lockvenv/bin/pip install --quiet pip-tools
+	.lockvenv/bin/pip-compile --quiet --extra test --strip-extras --no-emit-index-url --no-emit-find-links \
+		-o requirements.lock pyproject.toml
+	rm -rf .lockvenv
 
 clean:
 	rm -rf $(VENV)

@@ -51,7 +51,8 @@ NESTED = {
     "experiment": ("regenerate the paper's evaluations",
                    {"table3": ("experiments.table3", "Tables 3-5, Figures 5-6 (paired trials, claims)"),
                     "cvae": ("experiments.cvae_report", "Tables 1-2, Figure 4 (experiments/cvae/)"),
-                    "predictor": ("darc.cli", "LSTM accuracy vs baselines, and the drift comparison")}),
+                    "predictor": ("darc.cli", "LSTM accuracy vs baselines, and the drift comparison"),
+                    "physics": ("experiments.physics", "Tables 3-4 on the physics plant beside the kinematic one")}),
 }
 """``darc <group> <target>``: module with ``add_args`` and ``run``."""
 
@@ -65,18 +66,22 @@ class Parser(argparse.ArgumentParser):
 
 # ---------------------------------------------------------------------------- in-process commands
 def add_run_args(r: argparse.ArgumentParser) -> None:
-    from services.planner.core import METHODS
+    from services.planner.core import METHODS, VARIANTS
     from services.predictor.forecast import BACKENDS
     from services.sampler.generators import GENERATORS
 
     r.add_argument("--scenario", choices=("A", "B"), default="A", help="trajectory (default A)")
     r.add_argument("--method", choices=tuple(METHODS), default="PO-HU", help="Table 3 method (default PO-HU)")
+    r.add_argument("--variant", choices=tuple(VARIANTS), default="darc",
+                   help="darc (default: pose changes priced and spread, joint limits seen) or paper "
+                        "(Algorithm 1 as printed, the paper-reproduction tables)")
     r.add_argument("--steps", type=int, default=500, help="control steps T (default 500)")
     r.add_argument("--seed", type=int, default=0, help="episode seed (default 0)")
     r.add_argument("--eta", type=float, default=0.3, help="disturbance strength (default 0.3)")
     r.add_argument("--horizon", "-H", type=int, default=8, help="planning horizon H (default 8)")
     r.add_argument("--q", type=float, default=1500.0, help="Q = q I6 (default 1500)")
-    r.add_argument("--solver", choices=("closed_form", "qp"), default="closed_form", help="control law (default closed_form)")
+    r.add_argument("--solver", choices=("closed_form", "qp"), default=None,
+                   help="control law: closed_form (eq. (9)) or qp (velocity and joint limits); default: the variant's")
     r.add_argument("--evaluator", choices=("compiled", "numpy"), default="compiled", help="Riccati evaluator")
     r.add_argument("--predictor", choices=BACKENDS, default="nominal",
                    help="reference source: nominal (N experiments) or lstm (P experiments)")
@@ -90,17 +95,17 @@ def cmd_run(args: argparse.Namespace) -> int:
     from services.inprocess import EpisodeConfig, run_episode
     from services.planner.core import PlannerConfig, default_drift
 
-    pc = PlannerConfig(method=args.method, H=args.horizon, q_weight=args.q, eta=args.eta,
+    pc = PlannerConfig(method=args.method, variant=args.variant, H=args.horizon, q_weight=args.q, eta=args.eta,
                        solver=args.solver, evaluator=args.evaluator,
                        drift=args.drift or default_drift(args.predictor), generator=args.generator)
     cfg = EpisodeConfig(scenario=args.scenario, steps=args.steps, seed=args.seed, planner=pc, predictor=args.predictor)
     res = run_episode(cfg)
-    out = {"scenario": args.scenario, "method": args.method, "seed": args.seed, "eta": args.eta,
+    out = {"scenario": args.scenario, "method": args.method, "variant": args.variant, "seed": args.seed, "eta": args.eta,
            "H": args.horizon, "Q": f"{args.q} I6", **res.summary()}
     if args.json:
         print(json.dumps(out))
         return 0
-    print(f"scenario {args.scenario}_{'N' if args.predictor == 'nominal' else 'P'}  method {args.method}  "
+    print(f"scenario {args.scenario}_{'N' if args.predictor == 'nominal' else 'P'}  method {args.method}  variant {args.variant}  "
           f"seed {args.seed}  eta {args.eta}  H {args.horizon}  Q {args.q:g} I6  steps {out['steps']}")
     print(f"total cost C_total (eq. 20): {out['total_cost']:.2f}")
     print(f"mean tracking error: {out['tracking_error_m'] * 1000:.2f} mm")
@@ -187,7 +192,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
 
 def add_health_args(h: argparse.ArgumentParser) -> None:
-    h.add_argument("services", nargs="*", help="services to ask (default: every one whose liveliness token is up)")
+    h.add_argument("services", nargs="*", help="services to ask (default: every one that answers darc/<robot>/*/health)")
     add_client_args(h, 2.0)
 
 
@@ -196,11 +201,15 @@ def cmd_health(args: argparse.Namespace) -> int:
 
     out = {}
     with PlannerClient(robot=args.robot, connect=args.connect, timeout=args.timeout, secure=args.secure) as c:
-        for name in args.services or c.alive():
+        for name in args.services:
             try:
                 out[name] = c.health(name)
             except (PlanError, ValueError) as exc:
                 out[name] = {"error": str(exc)}
+        if not args.services:  # one wildcard query; a service alive but silent is named
+            out = c.health_all()
+            for name in c.alive():
+                out.setdefault(name, {"error": f"{name}: alive, but no health reply within {args.timeout} s"})
         where = ", ".join(c.endpoints)
     print(json.dumps(out))
     if not out:
@@ -215,7 +224,7 @@ def _bench_loop(args) -> int:
     from services.launcher import bench_loop
 
     res = bench_loop(rate=args.rate, seconds=args.seconds, method=args.method, base_port=args.base_port,
-                     generator=args.generator, backend=args.backend, speculate=not args.no_speculate)
+                     generator=args.generator, backend=args.backend, speculate=not args.no_speculate, plant=args.plant)
     print(json.dumps(res) if args.json else
           f"{res['rate_hz']:g} Hz, {res['steps']} steps: missed {res['missed']}, state->command "
           f"p50 {res['p50_ms']:.2f} ms, p99 {res['p99_ms']:.2f} ms")
@@ -295,7 +304,11 @@ def add_bench_args(b: argparse.ArgumentParser) -> None:
     ld.add_argument("--pool", choices=("thread", "process"), default="thread", help="planner pool kind")
     ld.add_argument("--base-port", type=int, default=7450, help="mesh base port (default 7450)")
     ld.set_defaults(func=_bench_plan_load)
-    for sp in (pl, sa, pr, po, lo, ld):
+    pt = sub.add_parser("plant", help="wall time of one control period (dt = 0.1 s) of each plant, one core")
+    pt.add_argument("--repeats", type=int, default=500, help="control periods per plant (default 500)")
+    pt.set_defaults(func=_bench_json("services.simulator.bench", "bench_plant", repeats=1))
+    lo.add_argument("--plant", choices=("physics", "kinematic"), default="physics", help="simulated plant (default physics)")
+    for sp in (pl, sa, pr, po, lo, ld, pt):
         sp.add_argument("--json", action="store_true", help="print the results as one JSON object")
 
 

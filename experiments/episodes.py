@@ -3,7 +3,10 @@
 A spec is a flat dict (it travels as JSON to ``darc worker`` processes)::
 
     {"scenario": "A", "predictor": "nominal", "method": "PO-HU", "H": 8, "q": 1500.0,
-     "eta": 0.3, "seed": 0, "steps": 500, "generator": "cvae", "drift": "add"}
+     "eta": 0.3, "seed": 0, "steps": 500, "generator": "cvae", "drift": "add", "variant": "paper"}
+
+``variant`` is the planner's (services/planner/core.py VARIANTS): the paper-reproduction
+columns run ``paper`` (Algorithm 1 as printed), the product's columns ``darc``.
 
 :func:`run_local` wraps :func:`services.simulator.episode.run_episode` (nothing is changed in
 the episode or planner); a :class:`RecordingPlanner` subclass records, per step, the tracking
@@ -25,7 +28,7 @@ import numpy as np
 
 from services.planner.core import Planner, PlannerConfig
 
-SPEC_KEYS = ("scenario", "predictor", "method", "H", "q", "eta", "seed", "steps", "generator", "drift")
+SPEC_KEYS = ("scenario", "predictor", "method", "H", "q", "eta", "seed", "steps", "generator", "drift", "variant")
 
 #: Which episodes keep per-step traces (figures 5 and 6): a pure function of the spec, so that
 #: it is part of the cache key through :data:`TRACE_POLICY`.
@@ -35,12 +38,13 @@ FIG5_TRIALS = 10
 
 
 def make_spec(scenario: str, predictor: str, method: str, H: int, q: float, eta: float, seed: int,
-              steps: int, generator: str = "cvae", drift: str | None = None) -> dict:
+              steps: int, generator: str = "cvae", drift: str | None = None, variant: str = "paper") -> dict:
+    """One episode's spec; ``variant`` 'paper' (the reproduction, the default here) or 'darc'."""
     from services.planner.core import default_drift
 
     return {"scenario": scenario, "predictor": predictor, "method": method, "H": int(H), "q": float(q),
             "eta": float(eta), "seed": int(seed), "steps": int(steps), "generator": generator,
-            "drift": drift or default_drift(predictor)}
+            "drift": drift or default_drift(predictor), "variant": variant}
 
 
 def check_spec(spec: dict) -> dict:
@@ -53,7 +57,7 @@ def check_spec(spec: dict) -> dict:
 
 def planner_config(spec: dict) -> PlannerConfig:
     return PlannerConfig(method=spec["method"], H=int(spec["H"]), q_weight=float(spec["q"]), eta=float(spec["eta"]),
-                         drift=spec["drift"], generator=spec["generator"])
+                         drift=spec["drift"], generator=spec["generator"], variant=spec["variant"])
 
 
 def episode_config(spec: dict):
@@ -73,17 +77,22 @@ def keeps_paths(spec: dict) -> bool:
 
 
 class RecordingPlanner(Planner):
-    """A :class:`Planner` that records each step's ``u*(0)`` and ``u_bar`` (nothing else changes)."""
+    """A :class:`Planner` that records each step's ``u*(0)``, ``u_bar`` and the wrapped
+    ``theta_bar* - theta0`` (nothing else changes)."""
 
     def reset(self, seed: int | None = None) -> None:
         super().reset(seed)
         self.u0: list[np.ndarray] = []
         self.ubar: list[np.ndarray] = []
+        self.dtheta: list[np.ndarray] = []
 
-    def plan(self, *args, **kw):
-        res = super().plan(*args, **kw)
+    def plan(self, theta0, *args, **kw):
+        from services.planner.core import wrapped_delta
+
+        res = super().plan(theta0, *args, **kw)
         self.u0.append(res.u_seq[0].copy())
         self.ubar.append(res.u_bar.copy())
+        self.dtheta.append(wrapped_delta(res.theta_bar, np.asarray(theta0, dtype=float), self.model))
         return res
 
 
@@ -111,6 +120,15 @@ def _planner(pc: PlannerConfig) -> RecordingPlanner:
     return p
 
 
+def _switches(dtheta: np.ndarray) -> int:
+    """Pose transitions started: runs of consecutive steps whose chosen theta_bar* differs from
+    theta0 (dtheta (T, 8) != 0); a transition spread over several steps counts once."""
+    moving = np.any(np.abs(dtheta) > 0, axis=1)
+    starts = moving.copy()
+    starts[1:] &= ~moving[:-1]
+    return int(np.sum(starts))
+
+
 def _r(x, nd=6):
     return [round(float(v), nd) for v in np.asarray(x).ravel()]
 
@@ -120,7 +138,7 @@ def run_local(spec: dict, traces: bool | None = None) -> dict:
 
     terms : ``tracking = sum e'Qe``, ``control = sum u'Ru`` (u as applied, i.e. after the plant's
     clipping, which is what eq. (20) charges in :class:`~services.simulator.episode.Simulation`),
-    ``pose = sum kappa |theta_bar* - theta|^2``. ``control_tracking_only = sum |u*(0)|^2_R``
+    ``pose = sum kappa |theta_bar* - theta|^2`` (checked: ``pose_check_abs``). ``control_tracking_only = sum |u*(0)|^2_R``
     (the planned tracking part alone, unclipped) and ``control_pose_only = sum |u_bar|^2_R``;
     ``total_alt = tracking + control_tracking_only + pose`` is eq. (20) read with u(t) = u*(0).
     """
@@ -138,7 +156,7 @@ def run_local(spec: dict, traces: bool | None = None) -> dict:
     pose = float(res.total_cost - tracking - control)
     u0 = np.asarray(planner.u0)
     ubar = np.asarray(planner.ubar)
-    pose_check = float(pc.kappa * pc.tau**2 * np.sum(ubar**2))
+    pose_check = float(pc.kappa * np.sum(np.asarray(planner.dtheta) ** 2))
     c_u0 = float(np.einsum("ti,ij,tj->", u0, w.R, u0))
     ub9 = np.hstack([np.zeros((len(ubar), 1)), ubar])
     c_ubar = float(np.einsum("ti,ij,tj->", ub9, w.R, ub9))
@@ -150,6 +168,7 @@ def run_local(spec: dict, traces: bool | None = None) -> dict:
         "total_alt": tracking + c_u0 + pose,
         "pose_check_abs": abs(pose - pose_check),
         "pose_changes": int(np.sum(np.any(np.abs(ubar) > 0, axis=1))),
+        "pose_switches": _switches(np.asarray(planner.dtheta)),
         "saturated": int(res.saturated), "exceeded": int(res.exceeded),
         "plan_mean_ms": float(np.mean(res.timings) * 1e3),
         "wall_s": wall,
@@ -174,7 +193,7 @@ def run_services(spec: dict, timeout: float = 0.0) -> dict:
 
     check_spec(spec)
     steps = int(spec["steps"])
-    a = up_namespace(scenario=spec["scenario"], method=spec["method"], steps=steps, seed=int(spec["seed"]),
+    a = up_namespace(scenario=spec["scenario"], method=spec["method"], variant=spec["variant"], steps=steps, seed=int(spec["seed"]),
                      eta=float(spec["eta"]), horizon=int(spec["H"]), q=float(spec["q"]), backend=spec["predictor"],
                      generator=spec["generator"], drift=spec["drift"], clock="lockstep", plant="kinematic",
                      base_port=free_base_port(), json=True, timeout=timeout or (120.0 + steps * 0.5))

@@ -21,7 +21,7 @@ def compare_drift(seeds=range(5), scenarios=("A", "B"), etas=(0.3, 0.6), method=
         for eta in etas:
             row = {"scenario": sc, "eta": eta}
             for drift in ("add", "mean"):
-                pc = PlannerConfig(method=method, H=H, eta=eta, drift=drift)
+                pc = PlannerConfig(method=method, H=H, eta=eta, drift=drift, variant="paper")  # as measured (DECISIONS §6)
                 res = [run_episode(EpisodeConfig(scenario=sc, steps=steps, seed=s, planner=pc, predictor="lstm"), model)
                        for s in seeds]
                 c = np.array([r.total_cost for r in res])

@@ -52,6 +52,8 @@ def F(name, dtype, shape=(), unit="", required=True, doc="", choices=()):
 
 
 METHOD_NAMES = ("PO-HU", "PO-HU-1", "pPO-HU", "NPO-HU", "PO-NHU", "NPO-NHU")
+VARIANT_NAMES = ("darc", "paper")
+"""The planner's variants (services/planner/core.py VARIANTS): darc, the default, and paper."""
 FORECAST_SOURCES = ("lstm", "nominal", "constant_velocity", "hold")
 
 SCHEMAS: dict[str, tuple[Field, ...]] = {
@@ -104,6 +106,8 @@ SCHEMAS: dict[str, tuple[Field, ...]] = {
           doc="r(0) observed then r~(1..H); omitted: the planner's latest forecast"),
         F("H", "i64", required=False),
         F("method", "str", required=False, choices=METHOD_NAMES),
+        F("variant", "str", required=False, choices=VARIANT_NAMES,
+          doc="omitted: the planner's configured variant"),
         F("alpha", "f64", (3,), "m/step", required=False),
         F("Sigma", "f64", (3, 3), "m^2", required=False),
         F("Q", "f64", (6, 6), required=False),
@@ -146,6 +150,7 @@ SCHEMAS: dict[str, tuple[Field, ...]] = {
         F("rejected_by_reason", "map", required=False),
         F("last_error", "str", required=False),
         F("state", "str", choices=("ok", "degraded")),
+        F("counters", "map", required=False, doc="service-specific counters (simulator: contacts_self, contacts_ground, ...)"),
     ),
     "episode": (
         F("scenario", "str"),
@@ -160,6 +165,8 @@ SCHEMAS: dict[str, tuple[Field, ...]] = {
         F("latency_p50_ms", "f64", required=False, unit="ms", doc="state published -> command received"),
         F("latency_p99_ms", "f64", required=False, unit="ms"),
         F("done", "bool", doc="false for a progress report, true at the end"),
+        F("contacts", "map", required=False,
+          doc="physics plant: contacts counted (self, ground, self_periods, ground_periods, support_lost)"),
     ),
     "error": (
         F("error", "str", doc="what was wrong"),
@@ -173,14 +180,18 @@ def _int(name, v):
     if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
         raise ProtoError("type", f"{name}: expected an integer but found {type(v).__name__}")
     if not -(2**62) < int(v) < 2**62:
-        raise ProtoError("range", f"{name}: expected a 63-bit integer but found {v}")
+        found = v if abs(int(v)) < 10**30 else f"an integer of {len(str(abs(int(v))))} digits"
+        raise ProtoError("range", f"{name}: expected a 63-bit integer (|x| < 2^62) but found {found}")
     return int(v)
 
 
 def _float(name, v):
     if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
         raise ProtoError("type", f"{name}: expected a number but found {type(v).__name__}")
-    f = float(v)
+    try:
+        f = float(v)
+    except OverflowError:  # an integer of hundreds of digits (JSON)
+        raise ProtoError("range", f"{name}: expected a float 64 but found an integer of {len(str(v))} digits") from None
     if not math.isfinite(f):
         raise ProtoError("nonfinite", f"{name}: expected a finite number but found {f}")
     return f
@@ -193,6 +204,8 @@ def _array(name, v, shape, dims):
         raise ProtoError("too_large", f"{name}: expected at most {MAX_ROWS} rows but found {len(v)}")
     try:
         arr = np.asarray(v, dtype=np.float64)
+    except OverflowError:  # an element is an integer beyond float 64 (JSON)
+        raise ProtoError("range", f"{name}: expected float 64 values but found an integer beyond float 64") from None
     except (TypeError, ValueError):
         raise ProtoError("type", f"{name}: expected an array of numbers of shape {_pretty(shape)} (ragged or non-numeric)") from None
     if arr.dtype == object or arr.ndim != len(shape):

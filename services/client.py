@@ -6,7 +6,8 @@
         print(reply["u"], reply["J_star"])
 
 ``plan`` sends msgpack; ``plan_json`` sends a JSON object with JSON encoding (what a generic
-Zenoh tool would do) and returns the decoded JSON reply.
+Zenoh tool would do) and returns the decoded JSON reply. Unless given a ``transport`` that
+says otherwise, a client session connects only: it listens nowhere (no open port).
 """
 
 from __future__ import annotations
@@ -75,6 +76,22 @@ class PlannerClient:
     def health(self, service: str) -> dict:
         raw, ok = self._get(keys.health(self.robot, service), b"", zenoh.Encoding(codec.MSGPACK))
         return codec.decode(raw, "health")
+
+    def health_all(self) -> dict[str, dict]:
+        """{service: health} of every service answering ``darc/<robot>/*/health`` within the
+        timeout. Each service replies on its own key and the query asks for every reply (no
+        consolidation), so one query gets them all; malformed replies are left out."""
+        out = {}
+        for reply in self.session.get(keys.health(self.robot, "*"), timeout=self.timeout,
+                                      consolidation=zenoh.ConsolidationMode.NONE, target=zenoh.QueryTarget.ALL):
+            if reply.ok is None:
+                continue
+            try:
+                msg = codec.decode(reply.ok.payload.to_bytes(), "health")
+            except ProtoError:
+                continue
+            out[str(reply.ok.key_expr).split("/")[-2]] = msg
+        return dict(sorted(out.items()))
 
     def alive(self) -> list[str]:
         """Names of the services whose liveliness tokens are up."""

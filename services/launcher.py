@@ -150,7 +150,8 @@ def up_namespace(**kw) -> argparse.Namespace:
 
 
 def bench_loop(rate: float = 100.0, seconds: float = 60.0, method: str = "PO-HU", base_port: int = 7450,
-               generator: str = "nullspace", backend: str = "nominal", speculate: bool = True) -> dict:
+               generator: str = "nullspace", backend: str = "nominal", speculate: bool = True,
+               plant: str = "physics") -> dict:
     """All services as processes, realtime simulator at ``rate``: state published -> command
     received latency and missed steps (``darc bench loop``)."""
     import contextlib
@@ -158,7 +159,7 @@ def bench_loop(rate: float = 100.0, seconds: float = 60.0, method: str = "PO-HU"
 
     steps = int(round(rate * seconds))
     a = up_namespace(clock="realtime", rate=rate, steps=steps, method=method, base_port=base_port, json=True,
-                     generator=generator, backend=backend, speculate=speculate, timeout=seconds * 3 + 120)
+                     generator=generator, backend=backend, speculate=speculate, plant=plant, timeout=seconds * 3 + 120)
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
         code = run(a)
@@ -168,7 +169,7 @@ def bench_loop(rate: float = 100.0, seconds: float = 60.0, method: str = "PO-HU"
     res = json.loads(buf.getvalue())
     return {"rate_hz": rate, "steps": res["steps"], "missed": res["missed"], "p50_ms": res.get("latency_p50_ms"),
             "p99_ms": res.get("latency_p99_ms"), "method": method, "generator": generator, "backend": backend,
-            "speculate": speculate, "planner_timings_ms": res.get("planner_timings_ms", {}), "ok": True}
+            "speculate": speculate, "plant": plant, "planner_timings_ms": res.get("planner_timings_ms", {}), "ok": True}
 
 
 def run_bridge(a: argparse.Namespace, la: "Launcher") -> int:
@@ -338,7 +339,7 @@ def _nonneg_float(text: str) -> float:
 
 def _episode_args(p: argparse.ArgumentParser) -> None:
     """Flags that set service fields (services.upconfig.SHORTCUTS); absent unless typed."""
-    from services.planner.core import METHODS
+    from services.planner.core import METHODS, VARIANTS
     from services.predictor.forecast import BACKENDS
     from services.sampler.generators import GENERATORS
 
@@ -346,6 +347,9 @@ def _episode_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("episode (each flag overrides the --config file; defaults: the services' own)")
     g.add_argument("--scenario", choices=SCENARIOS, default=S, help="trajectory (default A)")
     g.add_argument("--method", choices=tuple(METHODS), default=S, help="planner method of Table 3 (default PO-HU)")
+    g.add_argument("--variant", choices=tuple(VARIANTS), default=S,
+                   help="planner variant: darc (default: pose changes priced and spread, joint limits seen) "
+                        "or paper (Algorithm 1 as printed; the paper-reproduction tables)")
     g.add_argument("--steps", type=_positive_int, default=S, help="control steps T (default 500)")
     g.add_argument("--seed", type=int, default=S, help="episode seed: human disturbance and candidate draws (default 0)")
     g.add_argument("--eta", type=_nonneg_float, default=S, help="disturbance strength (default 0.3)")
@@ -362,7 +366,11 @@ def _episode_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--clock", choices=("lockstep", "realtime"), default=S,
                    help="lockstep (deterministic, default) or realtime (wall clock at --rate)")
     g.add_argument("--rate", type=_nonneg_float, default=S, help="realtime rate in Hz (default 1/dt)")
-    g.add_argument("--plant", choices=("kinematic", "pybullet"), default=S, help="simulated plant")
+    g.add_argument("--plant", choices=("physics", "kinematic"), default=S,
+                   help="physics (pybullet dynamics, default) or kinematic (exact eq. (2), the paper's tables)")
+    g.add_argument("--latency", type=int, default=S, help="physics plant: actuation latency in periods (default 0)")
+    g.add_argument("--encoder-noise", dest="encoder_noise", type=_nonneg_float, default=S,
+                   help="physics plant: joint-encoder noise std in rad (default 0), seeded by --seed")
     g.add_argument("--robot", default=S, help="robot key prefix (default fetch)")
     g.add_argument("--trace", default=S, metavar="FILE.npz", help="simulator writes per-step arrays to this file")
     g.add_argument("--record", default=S, metavar="FILE.rrd", help="record the episode for Rerun (starts the viz service)")

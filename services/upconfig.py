@@ -9,7 +9,8 @@ One path, in this order (later wins):
    ``--seed`` is ``[simulator] seed`` and ``[planner] seed``, ...);
 4. rules that follow from the others, applied only to fields nobody set (:func:`_derive`):
    the planner's drift from the predictor's backend (DESIGN decision 6); in lockstep the planner
-   waits for the sampler and the forecast as long as it takes (30 s); the planner puts its
+   waits for the sampler and the forecast as long as it takes (30 s), in realtime at most half
+   the control period; the planner puts its
    candidates in commands when a viewer records; the simulator waits for every started service.
 
 The resolved tables are written to one TOML file that every service is started with
@@ -44,6 +45,7 @@ SHORTCUTS: dict[str, tuple[str, tuple[tuple[str, str], ...]]] = {
     "horizon": ("--horizon", (("planner", "H"),)),
     "q": ("--q", (("simulator", "q_weight"), ("planner", "q_weight"))),
     "method": ("--method", (("planner", "method"),)),
+    "variant": ("--variant", (("planner", "variant"),)),
     "drift": ("--drift", (("planner", "drift"),)),
     "speculate": ("--no-speculate", (("planner", "speculate"),)),
     "backend": ("--backend", (("predictor", "backend"),)),
@@ -51,6 +53,8 @@ SHORTCUTS: dict[str, tuple[str, tuple[tuple[str, str], ...]]] = {
     "clock": ("--clock", (("simulator", "clock"),)),
     "rate": ("--rate", (("simulator", "rate_hz"), ("bridge", "rate_hz"))),
     "plant": ("--plant", (("simulator", "plant"),)),
+    "latency": ("--latency", (("simulator", "latency"),)),
+    "encoder_noise": ("--encoder-noise", (("simulator", "encoder_noise"),)),
     "trace": ("--trace", (("simulator", "trace"),)),
     "record": ("--record", (("viz", "record"),)),
     "spawn": ("--spawn", (("viz", "spawn"),)),
@@ -125,9 +129,12 @@ def _derive(t: _Tables, a: argparse.Namespace) -> None:
 
         t.set("planner", "drift", default_drift(t.get("predictor", "backend")), "the predictor's backend")
     lockstep = "simulator" in t.services and t.get("simulator", "clock") == "lockstep"
+    period = 1.0 / (t.get("simulator", "rate_hz") or 1.0 / t.get("simulator", "dt")) if "simulator" in t.services else None
     for field in ("sampler_timeout", "forecast_timeout"):
         if lockstep and not t.is_set("planner", field):
             t.set("planner", field, LOCKSTEP_WAIT_S, "--clock lockstep")
+        elif period and not t.is_set("planner", field):  # realtime: a silent peer costs a degraded step, never a missed one
+            t.set("planner", field, period / 2, "--clock realtime: half the control period")
     if "viz" in t.services and not t.is_set("planner", "publish_candidates"):
         t.set("planner", "publish_candidates", True, "--record/--spawn")
     if "simulator" in t.services and not t.is_set("simulator", "wait_for"):

@@ -14,13 +14,15 @@ import time
 
 import numpy as np
 import pytest
+import xxhash
 import zenoh
 
 from proto import codec, keys
 from services.bridge import cdr, rmw_zenoh
-from services.bridge.core import (BridgeConfig, BridgeCore, arm_velocities_from_u, arm_vector, base_from_odometry,
-                                  clip_command, human_from_pose_stamped, joints_from_joint_state,
-                                  quaternion_from_rpy, rpy_from_quaternion, twist_from_u, yaw_from_quaternion)
+from services.bridge.core import (BridgeConfig, BridgeCore, StampError, arm_velocities_from_u, arm_vector,
+                                  base_from_odometry, clip_command, human_from_pose_stamped, joints_from_joint_state,
+                                  make_stamp, quaternion_from_rpy, rpy_from_quaternion, twist_from_u,
+                                  yaw_from_quaternion)
 from services.domain.robot import ARM_JOINTS, FetchModel, rpy_from_matrix
 from services.runtime.transport import TransportConfig, loopback
 
@@ -159,6 +161,48 @@ def test_liveliness_tokens_match_design_doc():
     assert rmw_zenoh.qos_to_keyexpr(rmw_zenoh.QoS(1, 1, 1, 10)) == ":1:,10:,:,:,,"
 
 
+# rmw_zenoh's GID of an entity: XXH3-128 of its liveliness key expression, low 64 bits then high
+# 64 bits in host (little-endian) order (rmw_zenoh_cpp/src/detail/liveliness_utils.cpp,
+# Entity::Entity). The expected bytes come from rmw_zenoh's own simplified_xxhash3.cpp (ros2/rmw_zenoh
+# rolling at bfc065f8c80c), compiled with a scratch driver that copies the two halves into the
+# GID as Entity does; the inputs cover XXH3's four length ranges (0-16, 17-128, 129-240, > 240).
+ZID = "aac3178e146ba6f1fc6e6a4085e77f21"
+GID_VECTORS = [
+    ("", "7f498d4624c30160d8984701d306aa99"),
+    ("@ros2_lv/0/x", "60cc6b63dcb4202d21a2be8629cece51"),
+    (f"@ros2_lv/0/{ZID}/0/0/NN/%/%/darc_bridge", "b7148cb58f6496aa388417e7c7e4c7d1"),
+    (f"@ros2_lv/0/{ZID}/0/3/MS/%/%/darc_bridge/%joint_states/sensor_msgs::msg::dds_::JointState_/"
+     "TypeHashNotSupported/::,10:,:,:,,", "73522f5fbdc9c527f1730f120ded15a5"),
+    (f"@ros2_lv/0/{ZID}/0/1/MP/%/%/darc_bridge/%cmd_vel/geometry_msgs::msg::dds_::Twist_/"
+     "RIHS01_9c45bf16fe0983d80e3cfe750d6835843d265a9a6c46bd2e609fcddde6fb8d2a/::,10:,:,:,,",
+     "2d2f44648edadca55c231b030bb6e6ad"),
+    (f"@ros2_lv/0/{ZID}/0/2/MP/%/%robot1%arm/darc_bridge/%arm_velocity_controller%commands/"
+     "std_msgs::msg::dds_::Float64MultiArray_/RIHS01_1025ddc6b9552d191f89ef1a8d2f60f3d373e28b283d8891ddcc974e8c55397f/"
+     "::,10:,:,:,,", "efad87ad652931d7432aeb125cca97a1"),
+    (f"@ros2_lv/42/{ZID}/7/12/MS/%/%site_a%cell_3%robot1/darc_bridge/%fetch%perception%human%"
+     "handle_pose_filtered_estimate/geometry_msgs::msg::dds_::PoseStamped_/"
+     "RIHS01_10f3786d7d40fd2b54367835614bff85d4ad3b5dab62bf8bca0cc232d73b4cd8/2::,5:,:,:,,",
+     "e73f41e14de4bf83ba9adc8367f50f48"),
+]
+
+
+def test_gid_is_rmw_zenohs_xxh3_128_of_the_liveliness_key():
+    ranges = {0 if len(t) <= 16 else 1 if len(t) <= 128 else 2 if len(t) <= 240 else 3 for t, _ in GID_VECTORS}
+    assert ranges == {0, 1, 2, 3}
+    for token, gid in GID_VECTORS:
+        assert rmw_zenoh.gid_for(token).hex() == gid, token
+    # the vectors are the bridge's own tokens
+    r = rmw_zenoh
+    assert r.node_token(0, ZID, 0, "darc_bridge") == GID_VECTORS[2][0]
+    assert r.entity_token(0, ZID, 0, 3, "MS", "darc_bridge", "/joint_states", "sensor_msgs/msg/JointState", r.QoS(),
+                          distro="humble") == GID_VECTORS[3][0]
+    assert r.entity_token(0, ZID, 0, 1, "MP", "darc_bridge", "/cmd_vel", "geometry_msgs/msg/Twist", r.QoS()) == GID_VECTORS[4][0]
+    assert r.entity_token(0, ZID, 0, 2, "MP", "darc_bridge", "/arm_velocity_controller/commands",
+                          "std_msgs/msg/Float64MultiArray", r.QoS(), namespace="/robot1/arm") == GID_VECTORS[5][0]
+    assert r.entity_token(42, ZID, 7, 12, "MS", "darc_bridge", "/fetch/perception/human/handle_pose_filtered_estimate",
+                          "geometry_msgs/msg/PoseStamped", r.SENSOR_QOS, namespace="/site_a/cell_3/robot1") == GID_VECTORS[6][0]
+
+
 def test_attachment_format():
     gid = bytes(range(16))
     a = rmw_zenoh.encode_attachment(7, 1_700_000_000_123_456_789, gid)
@@ -225,26 +269,30 @@ def test_clip_command():
     assert sat and uc.shape == (9,) and not uc.any()
 
 
-def _odom_dict(x, y, yaw):
-    return cdr.deserialize("nav_msgs/msg/Odometry", bytes(TS.serialize_cdr(ros_odometry(0.0, x, y, yaw), "nav_msgs/msg/Odometry")))
+WALL = 1_700_000_000.0  # the bridge's wall clock in the core tests (time.time())
 
 
-def _js_dict(arm, torso=None):
+def _odom_dict(x, y, yaw, stamp=WALL):
+    return cdr.deserialize("nav_msgs/msg/Odometry", bytes(TS.serialize_cdr(ros_odometry(stamp, x, y, yaw), "nav_msgs/msg/Odometry")))
+
+
+def _js_dict(arm, torso=None, stamp=WALL):
     names, pos = list(ARM_JOINTS), list(arm)
     if torso is not None:
         names.append("torso_lift_joint")
         pos.append(torso)
-    return {"header": {}, "name": names, "position": pos}
+    return {"header": {"stamp": make_stamp(stamp), "frame_id": ""}, "name": names, "position": pos}
 
 
 def test_core_state_ee_deadman_stale():
     core = BridgeCore(BridgeConfig(rate_hz=10.0), model=MODEL)
     arm = np.array([0.3, -0.4, 0.2, 1.0, -0.3, 0.5, 0.1])
     assert core.tick(0.0, 0.0).state is None  # nothing yet
-    core.on_odometry(_odom_dict(1.0, -2.0, 0.6), 0.0)
-    core.on_joint_state(_js_dict(arm), 0.0)
-    ps = {"pose": {"position": {"x": 1.0, "y": 2.0, "z": 0.9}, "orientation": dict(zip("xyzw", quaternion_from_rpy(0.1, -0.2, 0.3)))}}
-    core.on_human(ps, 0.0)
+    core.on_odometry(_odom_dict(1.0, -2.0, 0.6), 0.0, WALL)
+    core.on_joint_state(_js_dict(arm), 0.0, WALL)
+    ps = {"header": {"stamp": make_stamp(WALL), "frame_id": "map"},
+          "pose": {"position": {"x": 1.0, "y": 2.0, "z": 0.9}, "orientation": dict(zip("xyzw", quaternion_from_rpy(0.1, -0.2, 0.3)))}}
+    core.on_human(ps, 0.0, WALL)
     tk = core.tick(0.05, 0.05)
     assert tk.state["step"] == 0 and tk.human["step"] == 0 and tk.deadman and not tk.u.any()
     np.testing.assert_allclose(tk.state["base"], [1.0, -2.0, 0.6])
@@ -264,16 +312,40 @@ def test_core_state_ee_deadman_stale():
     # stale guard: joint states 0.31 s old > 3 periods -> no state, no human, counted
     assert tk.state is None and tk.human is None and tk.stale
     n = core.counters.stale
-    core.on_odometry(_odom_dict(1.0, -2.0, 0.6), 0.31)
+    core.on_odometry(_odom_dict(1.0, -2.0, 0.6), 0.31, WALL)
     tk = core.tick(0.35, 0.35)
     assert tk.state is None and tk.human is None and tk.stale and core.counters.stale == n + 1
-    core.on_joint_state(_js_dict(arm, torso=0.2), 0.36)
+    core.on_joint_state(_js_dict(arm, torso=0.2), 0.36, WALL)
     tk = core.tick(0.37, 0.37)
     assert tk.state["step"] == 2 and tk.state["torso"] == 0.2
     np.testing.assert_allclose(tk.state["ee"][:3], FetchModel(torso=0.2).fk(np.concatenate([[0.6], arm]))[:3]
                                + [1.0, -2.0, 0], atol=1e-12)
     assert tk.state["ee"][2] > ee[2] + 0.19  # the torso lifts the hand
     assert tk.human is None  # human pose 0.37 s old: stale
+
+
+def test_core_refuses_ros_stamps_further_from_now_than_the_bound():
+    core = BridgeCore(BridgeConfig(rate_hz=10.0, max_stamp_offset=1.0), model=MODEL)
+    arm = np.zeros(7)
+    for off in (1.5, -1.5, 1e6, -WALL):  # future, past, far future, the epoch (an unset stamp)
+        with pytest.raises(StampError, match=r"expected within 1 s of now .* but found"):
+            core.on_odometry(_odom_dict(1.0, 2.0, 0.3, stamp=WALL + off), 0.0, WALL)
+        with pytest.raises(StampError):
+            core.on_joint_state(_js_dict(arm, stamp=WALL + off), 0.0, WALL)
+        with pytest.raises(StampError):
+            core.on_human({"header": {"stamp": make_stamp(WALL + off)}, "pose": {}}, 0.0, WALL)
+    assert core.base is None and core.joints == {} and core.human is None  # nothing was taken in
+    assert core.counters.odom == core.counters.joint_states == core.counters.human_poses == 0
+    core.on_odometry(_odom_dict(1.0, 2.0, 0.3, stamp=WALL - 0.9), 0.0, WALL)  # within the bound
+    core.on_joint_state(_js_dict(arm, stamp=WALL + 0.9), 0.0, WALL)
+    assert core.tick(0.01, 0.01).state is not None
+    # 0 turns the check off (a robot on simulated time)
+    free = BridgeCore(BridgeConfig(max_stamp_offset=0.0), model=MODEL)
+    free.on_odometry(_odom_dict(1.0, 2.0, 0.3, stamp=12.5), 0.0, WALL)
+    assert free.base is not None
+    for bad in (-0.1, math.inf, math.nan):
+        with pytest.raises(ValueError, match="max_stamp_offset"):
+            BridgeConfig(max_stamp_offset=bad)
 
 
 # ============================================================================ over Zenoh
@@ -301,7 +373,7 @@ class StandInRobot:
 
     ARM0 = np.array([1.32, 1.40, -0.20, 1.72, 0.0, 1.66, 0.0])
 
-    def __init__(self, port: int, bridge_port: int, publish_joints: bool = True):
+    def __init__(self, port: int, bridge_port: int, publish_joints: bool = True, stamp_offset: float = 0.0):
         conf = TransportConfig(listen=(loopback(port),), connect=(loopback(bridge_port),)).to_zenoh()
         self.session = zenoh.open(conf)
         self.lock = threading.Lock()
@@ -313,6 +385,8 @@ class StandInRobot:
         self.arm_cmds: list = []
         self.attachments: list = []
         self.publish_joints = publish_joints
+        self.stamp_offset = stamp_offset  # added to the header stamps: a robot whose clock is off
+        self.gids: set[bytes] = set()
         self.stop = threading.Event()
         self.subs = [
             self.session.declare_subscriber(keyexpr("/cmd_vel", "geometry_msgs/msg/Twist"), self._on_twist),
@@ -331,6 +405,7 @@ class StandInRobot:
         seq, ts = struct.unpack_from("<qq", raw)
         assert len(raw) == 33 and raw[16] == 16
         self.attachments.append((seq, ts))
+        self.gids.add(raw[17:])
 
     def _on_twist(self, sample) -> None:
         m = TS.deserialize_cdr(sample.payload.to_bytes(), "geometry_msgs/msg/Twist")
@@ -358,7 +433,7 @@ class StandInRobot:
                 self.base = np.array([x + dt * self.v * math.cos(phi), y + dt * self.v * math.sin(phi), phi + dt * self.w])
                 self.arm = self.arm + dt * self.qd
                 base, arm = self.base.copy(), self.arm.copy()
-            t = time.time()
+            t = time.time() + self.stamp_offset
             if self.publish_joints:
                 names = ["l_wheel_joint", "r_wheel_joint", "torso_lift_joint", *reversed(ARM_JOINTS), "head_pan_joint"]
                 pos = [0.0, 0.0, 0.1, *reversed(arm.tolist()), 0.0]
@@ -417,8 +492,8 @@ def loop():
     assert ready.wait(20), "bridge not ready"
     robots, darcs = [], []
 
-    def make(publish_joints=True):
-        robots.append(StandInRobot(pr, pb, publish_joints))
+    def make(publish_joints=True, stamp_offset=0.0):
+        robots.append(StandInRobot(pr, pb, publish_joints, stamp_offset))
         darcs.append(Darc(pd, pb))
         time.sleep(0.8)  # let declarations propagate
         return robots[-1], darcs[-1]
@@ -488,6 +563,9 @@ def test_loop_commands_move_robot_and_state_follows(loop):
     assert any("/MP/%/%/darc_bridge/%cmd_vel/geometry_msgs::msg::dds_::Twist_/" + TS.hash_rihs01("geometry_msgs/msg/Twist") in t for t in toks)
     assert any("/MS/%/%/darc_bridge/%joint_states/sensor_msgs::msg::dds_::JointState_/" in t for t in toks)
     assert any("/MS/%/%/darc_bridge/%human%handle_pose/" in t for t in toks)
+    # the Twist publisher's GID in every attachment is rmw_zenoh's GID of its MP token
+    twist_tok = next(t for t in toks if "/MP/%/%/darc_bridge/%cmd_vel/" in t)
+    assert robot.gids == {xxhash.xxh3_128_intdigest(twist_tok.encode()).to_bytes(16, "little")}
     hl = darc.health()
     assert hl["state"] == "ok" and hl["rejected_by_reason"]["bridge_clipped"] >= 1
 
@@ -520,6 +598,24 @@ def test_stale_state_is_withheld_and_counted(loop):
     robot.publish_joints = True
     assert wait_until(lambda: len(darc.states) >= 2)
     assert wait_until(lambda: darc.health()["state"] == "ok")
+
+
+def test_ros_stamps_far_from_now_are_rejected_and_counted(loop):
+    """A robot whose header stamps are 5 s ahead, then 5 s behind the bridge's clock: every
+    JointState, Odometry and PoseStamped is rejected and counted as `stamp`, no DARC state goes
+    out; with its clock right again, states flow."""
+    robot, darc = loop(stamp_offset=5.0)
+    assert wait_until(lambda: darc.health()["rejected_by_reason"].get("stamp", 0) >= 30, step=0.1)
+    robot.stamp_offset = -5.0
+    n = darc.health()["rejected_by_reason"]["stamp"]
+    assert wait_until(lambda: darc.health()["rejected_by_reason"]["stamp"] >= n + 30, step=0.1)
+    h = darc.health()
+    assert darc.states == [] and darc.humans == [], "a state went out from rejected ROS messages"
+    assert h["state"] == "degraded" and h["rejected"] >= h["rejected_by_reason"]["stamp"] >= n + 30
+    assert h["rejected_by_reason"]["bridge_odom"] == h["rejected_by_reason"]["bridge_joint_states"] == 0
+    assert "header.stamp: expected within 1 s of now" in h["last_error"]
+    robot.stamp_offset = 0.0
+    assert wait_until(lambda: len(darc.states) >= 2 and len(darc.humans) >= 2)
 
 
 def test_real_planner_drives_the_stand_in_robot_through_the_bridge():

@@ -95,9 +95,12 @@ def test_pipeline_reduced_grid_cached_and_resumable(tmp_path):
     assert p["NPO-HU"]["total_cost"]["mean"] == p["NPO-NHU"]["total_cost"]["mean"]
     assert set(res["table4"]["cells"]) == {"A_N", "B_P"} and set(res["table4"]["cells"]["A_N"]) == {"1", "4", "6", "8"}
     assert set(res["table5"]["cells"]) == {str(h) for h in T5_HORIZONS}
-    assert res["timing"]["episodes_run"] == 2 * 3 * 2
+    assert res["timing"]["episodes_run"] == 2 * 3 * 2  # the paper variant's; darc's beside it
+    assert res["table3_darc"]["variant"] == "darc" and set(res["table3_darc"]["cells"]) == set(cells)
+    assert res["table3_darc"]["timing"]["episodes_run"] == 2 * 3 * 2 and len(res["table3_darc"]["targets"]) == 5
     report = (tmp_path / "REPORT.md").read_text()
     assert "Trials per cell: 2" in report and "Table 3" in report and "Claims" in report
+    assert "The `darc` variant beside the paper's" in report and "Issue 14's targets" in report
     for f in ("fig5_tracking.png", "fig6_cost.png"):
         assert (tmp_path / "figures" / f).stat().st_size > 10_000
     # local run of the same spec equals what the pool produced and cached
@@ -159,11 +162,14 @@ def test_two_zenoh_workers_equal_local(tmp_path):
         assert table3.main(argv) == 0, "".join((tmp_path / f"w{i}.log").read_text() for i in range(2))
         res = json.loads((tmp_path / "out" / "results.json").read_text())
         counts = res["dispatch_counts"]
-        assert set(counts) == {"t0", "t1"} and sum(counts.values()) == 6 and min(counts.values()) >= 1
-        for m in ("PO-HU", "NPO-HU"):
-            loc = [run_local(make_spec("A", "nominal", m, 8, 1500.0, 0.3, s, 10))["total_cost"] for s in range(3)]
-            st = res["table3"]["cells"]["A_N|1500|0.3"][m]["total_cost"]
-            assert abs(st["mean"] - float(np.mean(loc))) < 1e-9 and abs(st["std"] - float(np.std(loc, ddof=1))) < 1e-9
+        # 3 seeds x 2 methods x 2 variants (paper, darc: the default --variants)
+        assert set(counts) == {"t0", "t1"} and sum(counts.values()) == 12 and min(counts.values()) >= 1
+        for variant, key in (("paper", "table3"), ("darc", "table3_darc")):
+            for m in ("PO-HU", "NPO-HU"):
+                loc = [run_local(make_spec("A", "nominal", m, 8, 1500.0, 0.3, s, 10, variant=variant))["total_cost"]
+                       for s in range(3)]
+                st = res[key]["cells"]["A_N|1500|0.3"][m]["total_cost"]
+                assert abs(st["mean"] - float(np.mean(loc))) < 1e-9 and abs(st["std"] - float(np.std(loc, ddof=1))) < 1e-9
     finally:
         for p in procs:
             if p.poll() is None:

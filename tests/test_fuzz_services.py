@@ -33,10 +33,12 @@ def test_fuzz_every_input(tmp_path):
     client = PlannerClient(transport=TransportConfig(connect=eps), timeout=5.0)
     session = zenoh.open(TransportConfig(connect=eps).to_zenoh())
     tokens = Tokens(client.session)  # the client's own session sees every service before it asks
+    sent_by = Tokens(session)  # ... and so does the session that sends the malformed messages
     rng = np.random.default_rng(1234)
     try:
         for n in NAMES:
             tokens.wait(n, True, 120)
+            sent_by.wait(n, True, 120)
         w.wait(lambda c: len(c) > 5, 60, "commands before fuzzing")
         t0 = time.monotonic()
         before = {n: client.health(n) for n in NAMES}

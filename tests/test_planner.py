@@ -79,7 +79,7 @@ def test_terminal_cost_closed_form(model):
 
 def test_plan_combines_pose_and_tracking_control(model):
     rng = np.random.default_rng(1)
-    cfg = PlannerConfig(method="PO-HU", H=8)
+    cfg = PlannerConfig(method="PO-HU", H=8, variant="paper")  # Algorithm 1 as printed: u_bar = dtheta / tau
     pl = make_planner(cfg, model, seed=0)
     res = pl.plan(THETA0, np.zeros(2), window(model, 8, rng))
     assert res.pose_optimised and len(res.candidates) == 21  # theta0 + 20 sampled
@@ -93,7 +93,7 @@ def test_plan_combines_pose_and_tracking_control(model):
 
 def test_chosen_candidate_matches_reference_recursion(model):
     rng = np.random.default_rng(2)
-    pl = make_planner(PlannerConfig(method="PO-HU", H=6), model, seed=1)
+    pl = make_planner(PlannerConfig(method="PO-HU", H=6, variant="paper"), model, seed=1)  # the paper's c(H)
     win = window(model, 6, rng)
     res = pl.plan(THETA0, np.array([0.3, -0.2]), win)
     th = res.theta_bar
@@ -198,13 +198,13 @@ def test_qp_solver_respects_velocity_limits_in_the_loop(model):
     win = window(model, 8, rng, scale=0.05)
     win[0] = model.fk(THETA0) + np.array([0.4, -0.4, 0.3, 0, 0, 0])  # large error: limits bind
     qp = Planner(PlannerConfig(method="NPO-HU", solver="qp"), model=model).plan(THETA0, np.zeros(2), win)
-    cf = Planner(PlannerConfig(method="NPO-HU"), model=model).plan(THETA0, np.zeros(2), win)
+    cf = Planner(PlannerConfig(method="NPO-HU", solver="closed_form"), model=model).plan(THETA0, np.zeros(2), win)
     assert np.any(np.abs(cf.u_seq) > model.limits.u_max)  # the closed form exceeds the limits
     assert np.all(np.abs(qp.u_seq) <= model.limits.u_max + 1e-8)
     small = window(model, 8, rng, scale=1e-4)
     small[0] = model.fk(THETA0)
     a = Planner(PlannerConfig(method="NPO-HU", solver="qp"), model=model).plan(THETA0, np.zeros(2), small)
-    b = Planner(PlannerConfig(method="NPO-HU"), model=model).plan(THETA0, np.zeros(2), small)
+    b = Planner(PlannerConfig(method="NPO-HU", solver="closed_form"), model=model).plan(THETA0, np.zeros(2), small)
     assert np.allclose(a.u_seq, b.u_seq, atol=1e-6)
     res = run_episode(EpisodeConfig(steps=30, planner=PlannerConfig(method="NPO-HU", solver="qp")), model)
     assert res.exceeded == 0 and res.tracking_error < 0.05

@@ -234,3 +234,21 @@ def test_shipped_model_given_configuration(fm):
     assert not ref.fallback and np.max(ref.pose_error) < 1e-6
     # Diversity: the candidates are not all theta0 (Table 1 spreads ~0.05 rad per joint).
     assert np.mean(np.std(cs.theta - GIVEN, axis=0)) > 0.01
+
+
+def test_theta0_a_hair_past_a_limit_is_drawn_around_the_limit():
+    """A measured state (physics plant sag) 1 mrad past a limit still gets candidates within the
+    limits; 0.1 rad past it is an error naming the joint."""
+    from services.domain.errors import DarcValueError
+    from services.domain.scenario import THETA_GIVEN
+    from services.sampler.sampler import LIMIT_TOLERANCE, CVAESampler
+
+    model = FetchModel()
+    s = CVAESampler(fetch_model=model)
+    th = np.array(THETA_GIVEN, dtype=float)
+    th[2] = model.limits.lower[2] - 0.001
+    cs = s.generate(th, 5, 0)
+    assert np.all(model.within_limits(cs.theta))
+    th[2] = model.limits.lower[2] - 5 * LIMIT_TOLERANCE
+    with pytest.raises(DarcValueError, match="theta0: expected joint 2 within"):
+        s.generate(th, 5, 0)

@@ -60,18 +60,19 @@ def wait_alive(client: PlannerClient, names, timeout: float = 30.0) -> None:
     raise AssertionError(f"services {names} not alive; seen {client.alive()}")
 
 
-@pytest.mark.parametrize("method, backend, H", [("PO-HU", "nominal", 8), ("pPO-HU", "nominal", 8), ("PO-HU", "lstm", 4)])
-def test_lockstep_episode_over_services_equals_in_process(tmp_path, method, backend, H):
+@pytest.mark.parametrize("method, backend, H, variant", [("PO-HU", "nominal", 8, "darc"), ("pPO-HU", "nominal", 8, "darc"),
+                                                          ("PO-HU", "lstm", 4, "darc"), ("PO-HU", "nominal", 8, "paper")])
+def test_lockstep_episode_over_services_equals_in_process(tmp_path, method, backend, H, variant):
     base = free_base_port()
     trace = tmp_path / "trace.npz"
     out = subprocess.run([PY, "-m", "darc.cli", "up", "--steps", "40", "--seed", "3", "--method", method,
-                          "--backend", backend, "-H", str(H),
+                          "--variant", variant, "--backend", backend, "-H", str(H), "--plant", "kinematic",
                           "--base-port", str(base), "--trace", str(trace), "--json", "--timeout", "120",
                           "--logdir", str(tmp_path / "logs")],
                          capture_output=True, text=True, timeout=180)
     assert out.returncode == 0, out.stdout + out.stderr + "".join(p.read_text() for p in (tmp_path / "logs").glob("*.log"))
     res = json.loads(out.stdout)
-    pc = PlannerConfig(method=method, H=H, drift="mean" if backend == "lstm" else "add")
+    pc = PlannerConfig(method=method, H=H, drift="mean" if backend == "lstm" else "add", variant=variant)
     ref = run_episode(EpisodeConfig(scenario="A", steps=40, seed=3, planner=pc, predictor=backend))
     tr = np.load(trace)
     assert res["steps"] == 40 and res["missed"] == 0 and res["degraded_steps"] == 0

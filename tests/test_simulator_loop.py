@@ -175,3 +175,27 @@ def test_bad_clock_and_period_are_named():
         EpisodeLoop(sim(1), "wall")
     with pytest.raises(DarcValueError, match="period: expected > 0 s but found 0.0"):
         EpisodeLoop(sim(1), "realtime", period=0.0)
+
+
+def test_lockstep_resends_the_step_until_it_is_answered():
+    """A lockstep step whose answer does not come within resend_after is published again (a peer
+    that subscribed late gets it); once answered, nothing more is sent."""
+    import threading
+
+    from services.domain.robot import FetchModel
+    from services.simulator.episode import Simulation, SimulationConfig
+    from services.simulator.loop import EpisodeLoop
+
+    sim = Simulation(SimulationConfig(steps=3), FetchModel())
+    loop = EpisodeLoop(sim, "lockstep", 0.1, cmd_timeout=30.0)
+    obs = loop.observe()
+    sent = []
+
+    def resend():
+        sent.append(obs.step)
+        if len(sent) == 2:  # the peer answers after the second resend
+            threading.Thread(target=loop.receive, args=({"step": obs.step, "t": obs.t, "u": [0.0] * 9,
+                                                         "theta_bar": list(obs.state.theta), "method": "NPO-HU"},)).start()
+
+    assert loop.wait_answer(resend=resend, resend_after=0.01)
+    assert sent == [0, 0]

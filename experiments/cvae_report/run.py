@@ -146,7 +146,7 @@ def _episode(model: FetchModel, method: str, generator, seed: int, steps: int) -
     from services.inprocess import EpisodeConfig, run_episode
     from services.planner.core import Planner, PlannerConfig
 
-    pc = PlannerConfig(method=method, H=8, q_weight=1500.0, eta=0.3)
+    pc = PlannerConfig(method=method, H=8, q_weight=1500.0, eta=0.3, variant="paper")  # the paper's method, tau = dt
     w = pc.weights()
     pl = Planner(pc, model=model, seed=seed, generator=generator)
     t0 = time.perf_counter()

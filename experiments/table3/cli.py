@@ -14,7 +14,7 @@ from pathlib import Path
 
 from experiments.common import check_positive, comma_list, command_line
 from experiments.paper_data import METHOD_ORDER, TRAJ_ORDER
-from experiments.table3.grid import GENERATORS, PARTS, TRAJS
+from experiments.table3.grid import GENERATORS, PARTS, TRAJS, VARIANTS
 
 PROG = "darc experiment table3"
 DESCRIPTION = "the paper's Section 5.2 (Tables 3, 4, 5, Figures 5, 6) regenerated"
@@ -43,6 +43,10 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trajs", default=",".join(TRAJ_ORDER), help=f"comma list of {', '.join(TRAJS)} (default all)")
     p.add_argument("--qs", default="1500,1100", help="comma list of Q weights (Q = q I6; default 1500,1100)")
     p.add_argument("--etas", default="0.3,0.6", help="comma list of disturbance scales eta (default 0.3,0.6)")
+    p.add_argument("--variants", default=",".join(VARIANTS),
+                   help="comma list of planner variants for Table 3, side by side (default paper,darc): paper = "
+                        "Algorithm 1 as printed (the reproduction; Table 4 and the figures are its), darc = the "
+                        "product's default (issue 14's targets are checked on it)")
     p.add_argument("--generator", default="cvae", choices=GENERATORS,
                    help="candidate generator of the PO methods: cvae (refined onto the exact pose, default), "
                         "cvae-raw (the paper's filter only), nullspace")
@@ -78,10 +82,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 def selection(args: argparse.Namespace) -> dict:
-    """The parsed comma lists ``{"parts", "methods", "trajs", "qs", "etas"}``; ValueError naming a bad flag."""
+    """The parsed comma lists ``{"parts", "methods", "trajs", "qs", "etas", "variants"}``; ValueError naming a bad flag."""
     check_positive(args, ("trials", "steps", "workers", "min_workers", "t4_trials", "t5_repeats"))
     return {"parts": comma_list("--parts", args.parts, PARTS),
             "methods": comma_list("--methods", args.methods, METHOD_ORDER),
             "trajs": comma_list("--trajs", args.trajs, tuple(TRAJS)),
             "qs": comma_list("--qs", args.qs, kind=float),
-            "etas": comma_list("--etas", args.etas, kind=float)}
+            "etas": comma_list("--etas", args.etas, kind=float),
+            "variants": comma_list("--variants", args.variants, VARIANTS)}

@@ -3,6 +3,9 @@
 Table 3: the 6 methods x {A_P, B_P, A_N, B_N} x Q in {1500 I6, 1100 I6} x eta in {0.3, 0.6}; P = LSTM
 forecast with H = 4, N = the known nominal path with H = 8. Table 4: PO-HU at Q = 1500 I6,
 eta = 0.3 over H in {1, 4, 6, 8}. Trial i uses seed i in every method (paired).
+
+Every spec names the planner's variant: the paper-reproduction grid runs ``paper`` (Algorithm 1
+as printed), the product's grid beside it ``darc`` (:data:`VARIANTS`).
 """
 
 from __future__ import annotations
@@ -18,11 +21,15 @@ T5_HORIZONS = (4, 8, 12, 16, 20, 24)
 T5_METHODS = ("PO-HU", "NPO-HU", "PO-NHU")
 PARTS = ("table3", "table4", "table5", "figures")
 GENERATORS = ("cvae", "cvae-raw", "nullspace")
+VARIANTS = ("paper", "darc")
+"""The planner variants a grid may run (services/planner/core.py VARIANTS); 'paper' first: the
+reproduction, Table 4 and the figures are the paper variant's."""
 
 
 def table3_specs(trials: int, steps: int, methods=METHOD_ORDER, trajs=TRAJ_ORDER, qs=QS, etas=ETAS,
-                 generator: str = "cvae") -> list[dict]:
-    """Episode specs of Table 3, ordered traj > Q > eta > method > seed (seeds 0 .. trials - 1)."""
+                 generator: str = "cvae", variant: str = "paper") -> list[dict]:
+    """Episode specs of Table 3 for one planner variant, ordered traj > Q > eta > method > seed
+    (seeds 0 .. trials - 1)."""
     from experiments.episodes import make_spec  # imports the planner: not needed to build the CLI
 
     out = []
@@ -32,7 +39,7 @@ def table3_specs(trials: int, steps: int, methods=METHOD_ORDER, trajs=TRAJ_ORDER
             for eta in etas:
                 for m in methods:
                     for seed in range(trials):
-                        out.append(make_spec(sc, pred, m, H, q, eta, seed, steps, generator))
+                        out.append(make_spec(sc, pred, m, H, q, eta, seed, steps, generator, variant=variant))
     return out
 
 

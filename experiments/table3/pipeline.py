@@ -16,7 +16,7 @@ from experiments.table3.figures import figures
 from experiments.table3.grid import T4_HORIZONS, table3_specs, table4_specs
 from experiments.table3.render import DISCUSSION, TABLE5_NOTE, render
 from experiments.table3.run import Cache, cell_config, execute, table5
-from experiments.table3.stats import aggregate_table3, aggregate_table4, claims, table4_claims, timing
+from experiments.table3.stats import aggregate_table3, aggregate_table4, claims, table4_claims, targets, timing
 
 
 def run_report(args, sel: dict, command: str) -> dict:
@@ -57,7 +57,12 @@ def _run_parts(args, sel: dict, cache: Cache, dispatcher, out: Path, res: dict) 
     parts = sel["parts"]
     specs, results = [], []
     if "table3" in parts or "figures" in parts:
-        specs, results = _run_table3(args, sel, cache, dispatcher, res)
+        for variant in sel["variants"]:
+            sv, rv = _run_table3(args, sel, cache, dispatcher, res, variant)
+            if variant == "paper":
+                specs, results = sv, rv
+        if "paper" not in sel["variants"] and "figures" in parts:  # the figures are the paper variant's
+            specs, results = _run_table3(args, sel, cache, dispatcher, {}, "paper")
     if "table4" in parts:
         specs4 = table4_specs(args.t4_trials or args.trials, args.steps, sel["trajs"], T4_HORIZONS, args.generator)
         t4 = aggregate_table4(specs4, execute(specs4, cache, args.via, args.workers, dispatcher,
@@ -69,19 +74,27 @@ def _run_parts(args, sel: dict, cache: Cache, dispatcher, out: Path, res: dict) 
         res["figures"] = figures(specs, results, out / "figures")
 
 
-def _run_table3(args, sel: dict, cache: Cache, dispatcher, res: dict) -> tuple[list[dict], list[dict]]:
-    """Run (or take from the cache) the Table 3 grid; put its cells, claims and timing into ``res``."""
-    specs = table3_specs(args.trials, args.steps, sel["methods"], sel["trajs"], sel["qs"], sel["etas"], args.generator)
+def _run_table3(args, sel: dict, cache: Cache, dispatcher, res: dict, variant: str = "paper") -> tuple[list[dict], list[dict]]:
+    """Run (or take from the cache) the Table 3 grid of one planner variant; put its cells,
+    claims, issue 14's targets and timing into ``res["table3"]`` / ``res["timing"]`` (paper) or
+    ``res["table3_<variant>"]`` (its timing inside)."""
+    specs = table3_specs(args.trials, args.steps, sel["methods"], sel["trajs"], sel["qs"], sel["etas"], args.generator,
+                         variant=variant)
     n_run = sum(1 for s in specs if not cache.has(s, args.via))
     t0 = time.perf_counter()
-    results = execute(specs, cache, args.via, args.workers, dispatcher, not args.no_progress, "table3")
+    results = execute(specs, cache, args.via, args.workers, dispatcher, not args.no_progress, f"table3 {variant}")
     wall = time.perf_counter() - t0
     cells = aggregate_table3(specs, results)
-    res["table3"] = {"cells": cells, "claims": claims(cells),
-                     "claims_alt": claims(cells, "total_alt") if args.via == "local" else []}
-    res["discussion"] = DISCUSSION
+    out = {"variant": variant, "cells": cells, "claims": claims(cells),
+           "claims_alt": claims(cells, "total_alt") if args.via == "local" else [], "targets": targets(cells)}
     workers = args.workers if dispatcher is None else len(dispatcher.workers)
-    res["timing"] = timing(specs, results, args.steps, workers, n_run, wall)
+    tm = timing(specs, results, args.steps, workers, n_run, wall)
+    if variant == "paper":
+        res["table3"] = out
+        res["discussion"] = DISCUSSION
+        res["timing"] = tm
+    else:
+        res[f"table3_{variant}"] = out | {"timing": tm}
     return specs, results
 
 
@@ -90,6 +103,7 @@ def _meta(args, sel: dict, command: str, wall: float, dispatcher, res: dict) -> 
             "steps": args.steps, "workers": args.workers if dispatcher is None else len(res.get("dispatch_counts", {})),
             "via": args.via, "dispatch": args.dispatch, "cpus": os.cpu_count(), "parts": sel["parts"],
             "methods": sel["methods"], "trajs": sel["trajs"], "qs": sel["qs"], "etas": sel["etas"],
+            "variants": sel["variants"],
             "generator": args.generator, "finished": time.strftime("%Y-%m-%d %H:%M:%S")}
 
 
@@ -106,7 +120,7 @@ def rerender(out: Path) -> int:
     """Re-render REPORT.md (and the figures, from the cache) from ``<out>/results.json``; runs no episode."""
     res = json.loads((out / "results.json").read_text())
     meta = res["meta"]
-    if "figures" in meta.get("parts", ()):
+    if "figures" in meta.get("parts", ()) and (out / "cache").is_dir():  # without the cache, keep the figures
         cache = Cache(out / "cache")
         specs = table3_specs(meta["trials"], meta["steps"], meta["methods"], meta["trajs"], meta["qs"], meta["etas"],
                              meta["generator"])

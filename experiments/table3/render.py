@@ -13,7 +13,8 @@ import math
 from pathlib import Path
 
 from experiments.paper_data import METHOD_ORDER, PAPER_TABLE3, PAPER_TABLE3_MARKS, PAPER_TABLE4, PAPER_TABLE5, TRAJ_ORDER
-from experiments.table3.grid import T4_HORIZONS, T5_HORIZONS, T5_METHODS
+from experiments.table3.grid import T4_HORIZONS, T5_HORIZONS, T5_METHODS, VARIANTS
+from experiments.table3.stats import targets
 
 DISCUSSION = """### What reproduces, what does not, and why
 
@@ -55,6 +56,37 @@ A and B are our own (the paper does not give them, DESIGN decision 5) and Sigma_
 per-step standard deviations (DESIGN decision 4); only orderings are comparable.
 """
 
+VARIANT_NOTE = """`darc` is the product's default (`PlannerConfig.variant`, docs/DECISIONS.md decision 9). J*
+and Theorem 1 are the paper's; what changes: (1) c(H) prices a pose change at what eq. (20)
+charges for executing it, `dtheta' W dtheta` with `W = (R/tau^2 + kappa I)/(1 - (1 - dt/tau)^2)`
+(13.9 I at tau = 0.5 s, against kappa |dtheta|^2 = |dtheta|^2 in the paper, whose one-period
+execution eq. (20) charges 101 |dtheta|^2); (2) the change is executed over several periods,
+dt/tau of what is left per step, capped at half of each joint's velocity limit and refined onto
+the current end-effector pose; (3) the previous step's theta_bar* stays a candidate; (4) a
+per-joint limit barrier in c(H) (weight 0.3, from 0.3 rad of a limit); (5) the chosen
+candidate's inputs come from a QP over the velocity and joint-position limits whenever the
+closed form would break one. The plant, eq. (20) and its weights (R = I9, kappa = 1) are the same
+for both variants.
+"""
+
+VARIANT_MISSES = """**Why the targets are missed where they are** (docs/DECISIONS.md §9 has the measurements).
+On trajectory A no configuration is measurably better for tracking: the base's forward motion and
+the human's one-step noise set the cost, and the six methods end within 0.5 % of each other, so
+'PO-HU lowest' is a coin toss there and PO-HU(20) pays a little for the small transitions it
+takes (+0.24-0.25 on A_N at eta 0.3 over 10 seeds: the J* gains it switches for, a median 0.002 of J* for
+|dtheta| ~ 0.01 rad, do not materialise while the transition's charge does). Tried against it
+and dropped: a fixed price for starting a transition, J* with B along the transition path, the
+transition price x3 and x10 (A at best equal to NPO-HU, B worse by 3-6). On trajectory B PO-HU,
+PO-HU(1) and pPO-HU beat NPO-HU and PO-HU(20) is the lowest in every cell. The std and worst-episode
+targets fail only in B's eta = 0.6 cells, on seed 1: its human lifts the handle 0.46 m above
+the design path, out of the arm's reach with the torso at 0 (`python -m experiments.runaway
+floor`: the least tracking term any controller can reach on that episode is 519 at Q = 1500 I6,
+about 2.2x the cell's median by itself: under 3x the median, the rest of that episode would
+have to cost less than 0.8x a median episode; on A the same seed's floor is 82). That is the scenario (DESIGN decision 5 asks for
+trajectories reachable for every seed at eta = 0.6), not the controller: a higher torso or a
+bounded vertical drift would make it reachable.
+"""
+
 TABLE4_NOTE = """Our tracking error hardly depends on H. It is set by the human's one-step random move w(k):
 e(k+1) contains w(k), which no controller can anticipate, and E|w| for the per-step standard
 deviations eta (0.011, 0.02, 0.013) m at eta = 0.3 is about 7.2 mm (Monte Carlo), close to the 7.3-8.1 mm measured for every H (the P cells a little higher: forecast error).
@@ -76,6 +108,9 @@ def render(res: dict, out: Path | None = None) -> str:
     if "table3" in res:
         L += _table3(res["table3"]["cells"]) + _terms(res["table3"]["cells"]) + _claims(res["table3"])
         L.append(DISCUSSION)
+    for key in sorted(k for k in res if k.startswith("table3_")):
+        L += _variant(res, key)
+    L += _variant_supplements(res, out)
     if "table4" in res:
         L += _table4(res["table4"])
     if "table5" in res:
@@ -195,6 +230,99 @@ def _claims(t3res: dict) -> list[str]:
                  f"{_cells_short(c['holds_in'], c['cells'])} |")
     L.append("")
     return L
+
+
+def _variant(res: dict, key: str) -> list[str]:
+    """The section of another planner variant: C_total beside the paper variant's, its terms,
+    its claims and issue 14's targets for both."""
+    v = res[key]
+    name, cells = v["variant"], v["cells"]
+    paper = res.get("table3", {}).get("cells", {})
+    L = [f"## The `{name}` variant beside the paper's\n", VARIANT_NOTE,
+         f"### Table 3 grid: C_total, **{name}** / paper (mean ± std over trials)\n",
+         f"Marks on {name}: paired t-test against its own PO-HU(20), `*` p < 0.05, `**` p < 0.01.\n",
+         "| traj | Q | eta | " + " | ".join(METHOD_ORDER) + " |", "|---" * (3 + len(METHOD_ORDER)) + "|"]
+    for k, row in cells.items():
+        tr, q, eta = k.split("|")
+        out = []
+        for m in METHOD_ORDER:
+            if m not in row:
+                out.append("-")
+                continue
+            pm = paper.get(k, {}).get(m)
+            ps = _fmt(pm["total_cost"], 1) if pm else "-"
+            out.append(f"**{_fmt(row[m]['total_cost'], 1)}**{_p_mark(row[m].get('vs_PO-HU'))} / {ps}")
+        L.append(f"| {tr} | {q} I6 | {eta} | " + " | ".join(out) + " |")
+    L += ["", f"### Per method ({name}): eq. (20) terms, pose transitions, tails\n",
+          "`transitions` = pose transitions started (runs of steps heading for a theta_bar* other than theta0), "
+          "`moving` = steps with u_bar != 0, `worst / median` = the cell's worst episode over its median.\n",
+          "| cell | method | C_total | tracking | control | pose | transitions | moving | saturated | worst / median (seed) |",
+          "|---" * 10 + "|"]
+    for k, row in cells.items():
+        for m in METHOD_ORDER:
+            if m in row and "tracking" in row[m]:
+                s = row[m]
+                tl = s.get("total_cost_tail", {})
+                ratio = f"{tl['max'] / tl['median']:.2f} (seed {tl['worst_seed']})" if tl else "-"
+                tr = s.get("pose_switches", {}).get("mean", float("nan"))
+                L.append(f"| {k} | {m} | {s['total_cost']['mean']:.1f} | {s['tracking']['mean']:.1f} | "
+                         f"{s['control']['mean']:.1f} | {s['pose']['mean']:.2f} | {tr:.1f} | "
+                         f"{s['pose_changes']['mean']:.1f} | {s['saturated']['mean']:.1f} | {ratio} |")
+    L += ["", f"### Claims of Section 5.2 ({name})\n", "| claim | paper | cells where it holds | where |", "|---|---|---|---|"]
+    for c in v["claims"]:
+        L.append(f"| {c['claim']} | {c['paper']} | {c['cells_holding']} / {c['cells']} | {_cells_short(c['holds_in'], c['cells'])} |")
+    L += ["", "### Issue 14's targets, both variants\n",
+          "| target | goal | " + f"{name} | paper |", "|---|---|---|---|"]
+    pres = res.get("table3", {})
+    ptg = {t["target"]: t for t in pres.get("targets", targets(pres["cells"]) if "cells" in pres else [])}
+    for t in v["targets"]:
+        pt = ptg.get(t["target"])
+        mark = "met" if t["met"] else "missed"
+        pcell = f"{pt['cells_holding']} / {pt['cells']}" if pt and pt["cells"] else "n/a (no per-episode tails kept)" if pt else "-"
+        L.append(f"| {t['target']} | {t['goal']} of {t['cells']} | {t['cells_holding']} / {t['cells']} ({mark}) | {pcell} |")
+    L += ["", _target_misses(v["targets"], cells), "", VARIANT_MISSES]
+    return L
+
+
+def _variant_supplements(res: dict, out: Path | None) -> list[str]:
+    """The section of a variant run on its own into ``<out>/variant-<name>/`` (``--variants <name>
+    --out <out>/variant-<name>``), beside this report's paper variant."""
+    L = []
+    for name in VARIANTS:
+        key = f"table3_{name}"
+        f = out / f"variant-{name}" / "results.json" if out else None
+        if key in res or not f or not f.exists():
+            continue
+        sup = json.loads(f.read_text())
+        if key not in sup:
+            continue
+        m = sup["meta"]
+        L.append(f"<!-- {name} variant from variant-{name}/results.json -->")
+        sec = _variant({"table3": res.get("table3", {}), key: sup[key]}, key)
+        sec.insert(1, f"From `{m['command']}` ({m['trials']} trials per cell, seeds 0..{m['trials'] - 1}, "
+                      f"{m['steps']} steps, {m['wall_s'] / 60:.0f} min on {m['workers']} workers; full report in "
+                      f"`variant-{name}/REPORT.md`). The paper variant's figures beside it are this report's "
+                      f"({res['meta']['trials']} trials, seeds 0..{res['meta']['trials'] - 1}): means over different "
+                      "numbers of seeds, so compare orderings; the paired tests and targets use each variant's own "
+                      "seeds.\n")
+        L += sec
+    return L
+
+
+def _target_misses(tg: list[dict], cells: dict) -> str:
+    """Where each target is missed, with the figure it bounds."""
+    out = []
+    for t in tg:
+        miss = sorted(set(t["worst"]) - set(t["holds_in"])) if t["worst"] else []
+        if not miss:
+            continue
+        vals = []
+        for k in miss:
+            w = t["worst"][k]
+            vals.append(f"{k}: p = {w['p']:.3g}, NPO - PO = {w['mean_NPO_minus_PO']:.2f}" if isinstance(w, dict)
+                        else f"{k}: {w:.2f}")
+        out.append(f"- **{t['target']}** missed in {'; '.join(vals)}")
+    return "\n".join(out) if out else "Every target with a per-cell figure holds in every cell."
 
 
 def _table4(t4res: dict) -> list[str]:

@@ -190,7 +190,7 @@ def _time_plans(model, method: str, H: int, repeats: int, warmup: int = 10) -> d
     from services.planner.core import PlannerConfig
 
     theta0 = np.array(THETA_GIVEN)
-    pc = PlannerConfig(method=method, H=H)
+    pc = PlannerConfig(method=method, H=H, variant="paper")  # Table 5 times the paper's method
     human = scenario_human("A", 60, pc.disturbance(), pc.dt, initial_ee(model))
     pl = make_planner(pc, model, seed=0)
     ev, tot, ncand = [], [], []

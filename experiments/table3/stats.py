@@ -7,6 +7,8 @@ seconds. Tests pair the same seeds of a method and PO-HU(20) (:mod:`experiments.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from experiments.paper_data import METHOD_ORDER
@@ -49,8 +51,12 @@ def _method_stats(by_seed: dict[int, dict], ref: dict[int, dict] | None) -> dict
     seeds = sorted(by_seed)
     first = by_seed[seeds[0]]
     st = {t: mean_std([by_seed[k][t] for k in seeds]) for t in TERMS if t in first}
+    totals = [by_seed[k]["total_cost"] for k in seeds]
+    st["total_cost_tail"] = {"median": float(np.median(totals)), "max": float(np.max(totals)),
+                             "worst_seed": int(seeds[int(np.argmax(totals))])}
     st["wall_s"] = mean_std([by_seed[k]["wall_s"] for k in seeds])
     st["pose_changes"] = mean_std([by_seed[k].get("pose_changes", 0) for k in seeds])
+    st["pose_switches"] = mean_std([by_seed[k].get("pose_switches", 0) for k in seeds])
     st["saturated"] = mean_std([by_seed[k].get("saturated", 0) for k in seeds])
     if ref is not None:
         common = [k for k in seeds if k in ref]
@@ -140,6 +146,58 @@ def _claim(name: str, paper: str, per_cell: dict[str, bool]) -> dict:
     ok = [k for k, v in per_cell.items() if v]
     return {"claim": name, "paper": paper, "cells_holding": len(ok), "cells": len(per_cell),
             "holds_in": sorted(ok), "reproduces": bool(per_cell) and len(ok) == len(per_cell)}
+
+
+# ---------------------------------------------------------------------------- issue 14's targets
+ALPHA_TEST = 0.05
+"""Level of the paired tests of the targets."""
+
+
+def targets(t3: dict) -> list[dict]:
+    """Issue 14's targets for the product's variant, checked on one variant's cells.
+
+    1. PO-HU(20) <= NPO-HU by a paired test: PO-HU's mean is not above NPO-HU's, or it is but
+       the paired t-test (same seeds) does not find the difference (p >= :data:`ALPHA_TEST`);
+       ``strict`` counts the cells where PO-HU is below with p < ALPHA_TEST. Goal: every cell.
+    2. PO-HU(20) has the lowest mean of the six methods. Goal: at least 12 of 16 cells (3/4 of
+       the cells with all six methods on a reduced grid).
+    3. No method's std above 50 % of its mean. Goal: every cell.
+    4. Every method's worst episode at most 3x its median. Goal: every cell.
+
+    Returns ``[{"target", "goal", "cells_holding", "cells", "holds_in", "met", "worst"}]``;
+    ``worst`` maps each cell to the figure the target bounds (p or mean difference, std/mean,
+    worst/median), 1 and 2 skip cells without the methods they compare.
+    """
+    pair = {k: r for k, r in t3.items() if "PO-HU" in r and "NPO-HU" in r}
+    full = {k: r for k, r in t3.items() if all(m in r for m in METHOD_ORDER)}
+    n16 = len(t3)
+
+    def diff(r):  # mean(NPO-HU - PO-HU) over the paired seeds, and its p
+        v = r["NPO-HU"]["vs_PO-HU"]
+        return v["mean_diff"], v["p"]
+
+    not_worse = {k: diff(r)[0] >= 0 or not diff(r)[1] < ALPHA_TEST for k, r in pair.items()}
+    strict = {k: diff(r)[0] > 0 and diff(r)[1] < ALPHA_TEST for k, r in pair.items()}
+    lowest = {k: all(r["PO-HU"]["total_cost"]["mean"] <= r[m]["total_cost"]["mean"] for m in METHOD_ORDER)
+              for k, r in full.items()}
+    spread = {k: max(r[m]["total_cost"]["std"] / r[m]["total_cost"]["mean"] for m in r) for k, r in t3.items()}
+    tail = {k: max(r[m]["total_cost_tail"]["max"] / r[m]["total_cost_tail"]["median"] for m in r
+                   if "total_cost_tail" in r[m]) for k, r in t3.items()
+            if any("total_cost_tail" in r[m] for m in r)}  # results from before the tails were kept have none
+    return [
+        _target("PO-HU(20) <= NPO-HU (paired t, not significantly above)", len(pair), not_worse,
+                {k: {"mean_NPO_minus_PO": diff(r)[0], "p": diff(r)[1]} for k, r in pair.items()}),
+        _target("PO-HU(20) < NPO-HU (paired t, p < 0.05)", len(pair), strict, {}),
+        _target("PO-HU(20) lowest mean C_total of the six", math.ceil(0.75 * len(full)), lowest, {}),
+        _target("no method's std above 50 % of its mean", n16, {k: v <= 0.5 for k, v in spread.items()}, spread),
+        _target("every method's worst episode <= 3x its median", len(tail), {k: v <= 3.0 for k, v in tail.items()}, tail),
+    ]
+
+
+def _target(name: str, goal: int, per_cell: dict[str, bool], worst: dict) -> dict:
+    ok = sorted(k for k, v in per_cell.items() if v)
+    return {"target": name, "goal": goal, "cells_holding": len(ok), "cells": len(per_cell), "holds_in": ok,
+            "met": bool(per_cell) and len(ok) >= goal, "worst": worst}
 
 
 # ---------------------------------------------------------------------------- timing

@@ -17,7 +17,10 @@ Safety (:class:`BridgeCore`)
   non-finite command is refused (zero velocity);
 - deadman: a command older than ``deadman_periods`` periods (default 2) yields zero velocity;
 - stale-state guard: no DARC ``robot_state`` while odometry or joint states are older than
-  ``stale_after`` seconds (counted ``stale``); no ``human_pose`` while the handle pose is.
+  ``stale_after`` seconds (counted ``stale``); no ``human_pose`` while the handle pose is;
+- stamp guard: a ROS message whose ``header.stamp`` is further than ``max_stamp_offset`` seconds
+  from the bridge's wall clock, in the past or in the future, is refused (:class:`StampError`;
+  the service counts it as ``stamp``) and changes nothing.
 """
 
 from __future__ import annotations
@@ -72,6 +75,21 @@ def _quat(d: dict) -> tuple[float, float, float, float]:
 def stamp_s(header: dict) -> float:
     st = header["stamp"]
     return float(st["sec"]) + 1e-9 * float(st["nanosec"])
+
+
+class StampError(ValueError):
+    """A ROS header stamp too far from the bridge's wall clock."""
+
+
+def check_stamp(header: dict, wall: float, bound: float) -> float:
+    """The stamp of ``header`` (s since the UNIX epoch, ROS time); raises :class:`StampError`
+    when it lies further than ``bound`` seconds from ``wall`` (``time.time()``), either way.
+    ``bound`` 0 checks nothing (a robot on simulated time)."""
+    t = stamp_s(header)
+    if bound > 0 and not abs(t - wall) <= bound:
+        raise StampError(f"header.stamp: expected within {bound:g} s of now ({wall:.3f}) "
+                         f"but found {t:.3f} ({t - wall:+.3f} s)")
+    return t
 
 
 def make_stamp(t: float) -> dict:
@@ -151,13 +169,16 @@ class BridgeConfig:
     """rate_hz : DARC state rate (and command period). deadman_periods : a command older than
     this many periods is no longer applied. stale_after : max age (s) of odometry and joint
     states for a DARC state to be published (default 3 periods). human_stale_after : the same
-    for the handle pose. torso : FK torso height when JointState carries none (m)."""
+    for the handle pose. torso : FK torso height when JointState carries none (m).
+    max_stamp_offset : max distance (s) between a ROS header stamp and the bridge's wall clock,
+    past or future (0: no check)."""
 
     rate_hz: float = 10.0
     deadman_periods: float = 2.0
     stale_after: float = 0.0
     human_stale_after: float = 0.0
     torso: float = 0.0
+    max_stamp_offset: float = 1.0
 
     def __post_init__(self):
         if not self.rate_hz > 0:
@@ -166,6 +187,8 @@ class BridgeConfig:
             raise ValueError(f"deadman_periods: expected > 0 but found {self.deadman_periods}")
         if self.stale_after < 0 or self.human_stale_after < 0:
             raise ValueError("stale_after: expected >= 0")
+        if not (math.isfinite(self.max_stamp_offset) and self.max_stamp_offset >= 0):
+            raise ValueError(f"max_stamp_offset: expected a finite number >= 0 (s) but found {self.max_stamp_offset}")
 
     @property
     def period(self) -> float:
@@ -211,7 +234,8 @@ class Counters:
 @dataclass
 class BridgeCore:
     """Latest robot/human observations and the newest command, turned into one :class:`Tick`
-    per period by :meth:`tick`. Times are ``time.monotonic()`` seconds passed in by the caller."""
+    per period by :meth:`tick`. Times are passed in by the caller: ``now`` is
+    ``time.monotonic()`` seconds, ``wall`` is ``time.time()`` (for the ROS header stamps)."""
 
     cfg: BridgeConfig = field(default_factory=BridgeConfig)
     model: FetchModel | None = None
@@ -242,12 +266,14 @@ class BridgeCore:
         return m
 
     # inputs ------------------------------------------------------------------
-    def on_odometry(self, odom: dict, now: float) -> None:
+    def on_odometry(self, odom: dict, now: float, wall: float) -> None:
+        check_stamp(odom["header"], wall, self.cfg.max_stamp_offset)
         self.base = base_from_odometry(odom)
         self.odom_time = now
         self.counters.odom += 1
 
-    def on_joint_state(self, js: dict, now: float) -> None:
+    def on_joint_state(self, js: dict, now: float, wall: float) -> None:
+        check_stamp(js["header"], wall, self.cfg.max_stamp_offset)
         found = joints_from_joint_state(js)
         if not found:
             return
@@ -256,7 +282,8 @@ class BridgeCore:
             self.joints_time = now
         self.counters.joint_states += 1
 
-    def on_human(self, ps: dict, now: float) -> None:
+    def on_human(self, ps: dict, now: float, wall: float) -> None:
+        check_stamp(ps["header"], wall, self.cfg.max_stamp_offset)
         self.human = human_from_pose_stamped(ps)
         self.human_time = now
         self.counters.human_poses += 1

@@ -22,7 +22,6 @@ to Zenoh key expressions", "Graph Cache" and "Publishers"; see ``docs/BRIDGE.md`
 
 from __future__ import annotations
 
-import hashlib
 import itertools
 import logging
 import struct
@@ -30,6 +29,8 @@ import threading
 import time
 from dataclasses import dataclass
 from typing import Callable
+
+import xxhash
 
 from services.bridge import cdr
 
@@ -115,9 +116,11 @@ def entity_token(domain: int, zid: str, nid: int, eid: int, kind: str, node: str
 
 
 def gid_for(token: str) -> bytes:
-    """A 16-byte GID from the entity's liveliness key expression (rmw_zenoh hashes the same
-    string with XXH3-128; any stable unique 16 bytes serve the receivers)."""
-    return hashlib.blake2b(token.encode(), digest_size=GID_SIZE).digest()
+    """The 16-byte GID of the entity whose liveliness key expression is ``token``, as rmw_zenoh
+    computes it (``Entity::Entity`` in ``rmw_zenoh_cpp/src/detail/liveliness_utils.cpp``): the
+    XXH3-128 (seed 0, default secret) of the whole key expression, its low 64 bits then its high
+    64 bits, each in little-endian byte order, i.e. the 128-bit value in little-endian."""
+    return xxhash.xxh3_128_intdigest(token.encode()).to_bytes(GID_SIZE, "little")
 
 
 # ---------------------------------------------------------------------------- attachment

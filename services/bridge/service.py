@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 from proto import keys
 from services.bridge import rmw_zenoh
-from services.bridge.core import BridgeConfig, BridgeCore, arm_velocities_from_u, twist_from_u
+from services.bridge.core import BridgeConfig, BridgeCore, StampError, arm_velocities_from_u, twist_from_u
 from services.runtime.config import add_service_args, config_from_args, service_parser, setup_logging
 from services.runtime.service import Service
 from services.runtime.transport import TransportConfig, add_transport_args, transport_from_args
@@ -39,7 +39,11 @@ POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 @dataclass(frozen=True)
 class BridgeServiceConfig:
     """robot : DARC key prefix. rate_hz, deadman_periods, stale_after, human_stale_after,
-    torso : see :class:`services.bridge.core.BridgeConfig`. domain_id : ROS_DOMAIN_ID.
+    torso : see :class:`services.bridge.core.BridgeConfig`. max_stamp_offset : a ROS message
+    whose header stamp is further than this (s) from the bridge's wall clock, past or future, is
+    rejected and counted as ``stamp`` in health (default 1 s: the clock offset of two
+    NTP-synchronised hosts plus transport is far below it, a replayed or unsynchronised source is
+    not; 0 turns the check off, for a robot on simulated time). domain_id : ROS_DOMAIN_ID.
     distro : humble, jazzy, kilted or rolling (type hashes in key expressions). attachment :
     'current' (rmw_zenoh >= Jazzy 0.2.4 / Humble 0.1.2 / Rolling 0.6.0) or 'legacy'.
     node, namespace : the bridge's ROS node. *_topic : ROS topics (fully qualified or relative
@@ -51,6 +55,7 @@ class BridgeServiceConfig:
     stale_after: float = 0.0
     human_stale_after: float = 0.0
     torso: float = 0.0
+    max_stamp_offset: float = 1.0
     domain_id: int = 0
     distro: str = "jazzy"
     attachment: str = rmw_zenoh.ATTACHMENT_CURRENT
@@ -71,7 +76,8 @@ class BridgeServiceConfig:
 
     def core(self) -> BridgeConfig:
         return BridgeConfig(rate_hz=self.rate_hz, deadman_periods=self.deadman_periods, stale_after=self.stale_after,
-                            human_stale_after=self.human_stale_after, torso=self.torso)
+                            human_stale_after=self.human_stale_after, torso=self.torso,
+                            max_stamp_offset=self.max_stamp_offset)
 
 
 class BridgeService(Service):
@@ -108,10 +114,14 @@ def serve(cfg: BridgeServiceConfig, transport: TransportConfig, ready: threading
 
         node = rmw_zenoh.RosNode(svc.session, cfg.node, cfg.namespace, cfg.domain_id, cfg.distro, cfg.attachment)
 
-        def ros_handler(fn):
+        def ros_handler(fn, topic: str):
             def handle(msg: dict, _att) -> None:
-                with lock:
-                    fn(msg, time.monotonic())
+                try:
+                    with lock:
+                        fn(msg, time.monotonic(), time.time())
+                except StampError as exc:
+                    svc.reject("stamp", f"{topic}: {exc}")
+                    return
                 svc.count_in()
             return handle
 
@@ -120,9 +130,10 @@ def serve(cfg: BridgeServiceConfig, transport: TransportConfig, ready: threading
 
         twist_pub = node.publisher(cfg.cmd_vel_topic, TWIST)
         arm_pub = node.publisher(cfg.arm_topic, FLOAT64_ARRAY)
-        node.subscription(cfg.joint_states_topic, JOINT_STATE, ros_handler(core.on_joint_state), on_error=ros_error)
-        node.subscription(cfg.odom_topic, ODOMETRY, ros_handler(core.on_odometry), on_error=ros_error)
-        node.subscription(cfg.human_topic, POSE_STAMPED, ros_handler(core.on_human), on_error=ros_error)
+        for topic, typename, fn in ((cfg.joint_states_topic, JOINT_STATE, core.on_joint_state),
+                                    (cfg.odom_topic, ODOMETRY, core.on_odometry),
+                                    (cfg.human_topic, POSE_STAMPED, core.on_human)):
+            node.subscription(topic, typename, ros_handler(fn, topic), on_error=ros_error)
         log.info("bridge: ROS node %s (domain %d, %s), %s -> %s", node.name, cfg.domain_id, cfg.distro,
                  twist_pub.key, arm_pub.key)
         svc.ready()
@@ -169,6 +180,8 @@ def add_args(p: argparse.ArgumentParser) -> None:
                    help="periods without a fresh command before the robot is stopped")
     p.add_argument("--stale-after", dest="stale_after", type=float, help="max age (s) of odom/joint states")
     p.add_argument("--torso", type=float, help="torso height (m) when /joint_states carries none")
+    p.add_argument("--max-stamp-offset", dest="max_stamp_offset", type=float,
+                   help="reject ROS messages whose header stamp is further than this (s) from now (default 1; 0: off)")
     p.add_argument("--domain-id", dest="domain_id", type=int, help="ROS_DOMAIN_ID of the robot's ROS 2 graph")
     p.add_argument("--distro", choices=sorted(rmw_zenoh.DISTROS), help="ROS 2 distribution (type hashes)")
     p.add_argument("--attachment", choices=(rmw_zenoh.ATTACHMENT_CURRENT, rmw_zenoh.ATTACHMENT_LEGACY),

@@ -52,3 +52,12 @@ def check_spd(name: str, M: np.ndarray, semi: bool = False, tol: float = 1e-12) 
     if not semi and lam <= tol * scale:
         raise DarcValueError(f"{name}: expected positive definite but found smallest eigenvalue {lam:.6g}")
     return M
+
+
+class Rejected(DarcValueError):
+    """A valid message that a service does not act on. ``reason`` is the rejection code the
+    service counts (``stale``, ``future``, ... see proto/README.md, Rejections)."""
+
+    def __init__(self, reason: str, message: str):
+        super().__init__(message)
+        self.reason = reason

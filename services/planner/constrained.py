@@ -39,6 +39,14 @@ Constraints (each optional)
   bounded joints of a :class:`services.domain.robot.RobotLimits` (continuous joints and the
   heading phi are skipped; ``limits.continuous`` marks them).
 
+A known velocity ``u_offset(k)`` (9,) may ride on every input (the pose transition of the
+``darc`` variant, ``services/planner/core.py``): the robot is commanded ``u(k) + u_offset(k)``, so
+the box becomes ``|u(k) + u_offset(k)| <= u_max`` and the joint path integrates both; the offset
+moves in the null space of the Jacobian and does not enter the error dynamics.
+
+``B`` may be one (6, 9) matrix for the whole horizon (the paper) or one per step, (H, 6, 9),
+linearised along the predicted joint path; then ``e(k+1) = e(k) + B(k) u(k) + d(k)``.
+
 Solver
 ------
 The QP is condensed (``u`` is the only variable, ``9 H`` of them) in numpy and solved with
@@ -116,7 +124,8 @@ def mean_error_path(B: np.ndarray, d: np.ndarray, e0: np.ndarray, u: np.ndarray)
 
     Parameters
     ----------
-    B : (6, 9) ndarray
+    B : (6, 9) or (H, 6, 9) ndarray
+        One input matrix for every step, or ``B(k)`` per step.
     d : (H, 6) ndarray
     e0 : (6,) ndarray
     u : (H, 9) ndarray
@@ -125,7 +134,10 @@ def mean_error_path(B: np.ndarray, d: np.ndarray, e0: np.ndarray, u: np.ndarray)
     -------
     e : (H+1, 6) ndarray
     """
-    steps = np.asarray(u, dtype=float) @ np.asarray(B, dtype=float).T + np.asarray(d, dtype=float)
+    B = np.asarray(B, dtype=float)
+    u = np.asarray(u, dtype=float)
+    Bu = np.einsum("kij,kj->ki", B, u) if B.ndim == 3 else u @ B.T
+    steps = Bu + np.asarray(d, dtype=float)
     e = np.empty((steps.shape[0] + 1, NPOSE))
     e[0] = e0
     e[1:] = e0 + np.cumsum(steps, axis=0)
@@ -164,7 +176,7 @@ def open_loop_cost(
 
     Parameters
     ----------
-    B : (6, 9) ndarray
+    B : (6, 9) or (H, 6, 9) ndarray
     d : (H, 6) ndarray
         Mean increments from :func:`services.planner.riccati.increments`.
     e0 : (6,) ndarray
@@ -179,9 +191,9 @@ def open_loop_cost(
         ``sum_{k=0}^{H} |e(k)|_Q^2 + sum_k |u(k)|_R^2 + cH + H(H+1)/2 Tr(Q D Sigma D')`` with
         ``e`` the mean error path.
     """
-    B = check_array("B", B, (NPOSE, NU))
     d = check_array("d", d, (None, NPOSE))
     H = check_horizon(d.shape[0])
+    B = _check_B(B, H)
     e0 = check_array("e0", e0, (NPOSE,))
     u = check_array("u", u, (H, NU))
     e = mean_error_path(B, d, e0, u)
@@ -211,6 +223,56 @@ def joint_path(theta_bar: np.ndarray, u: np.ndarray, dt: float = 0.1) -> np.ndar
     out[0] = theta_bar
     out[1:] = theta_bar + dt * np.cumsum(u[:, 1:], axis=0)
     return out
+
+
+def _check_B(B, H: int) -> np.ndarray:
+    """B : (6, 9) or (H, 6, 9), checked."""
+    B = np.asarray(B, dtype=float)
+    if B.ndim == 3:
+        return check_array("B", B, (H, NPOSE, NU))
+    return check_array("B", B, (NPOSE, NU))
+
+
+def _condensed(B: np.ndarray, d: np.ndarray, e0: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Hessian (9H, 9H) and gradient (9H,) of the objective ``0.5 x'Hx + g'x + const`` in
+    ``x = vec(u)`` (row-major: ``x[9j:9j+9] = u(j)``).
+
+    Mean path ``e(k) = c(k) + sum_{j<k} B(j) u(j)``, ``c(k) = e0 + sum_{j<k} d(j)``. B : (6, 9)
+    (constant, the closed form below) or (H, 6, 9) (``G`` (6H, 9H) built block by block).
+    """
+    H = d.shape[0]
+    c = np.empty((H + 1, NPOSE))
+    c[0] = e0
+    c[1:] = e0 + np.cumsum(d, axis=0)
+    if B.ndim == 2:
+        BQB = B.T @ Q @ B
+        idx = np.arange(H)
+        weight = H - np.maximum.outer(idx, idx)  # number of k > max(i, j)
+        Hm = 2.0 * np.kron(weight, BQB) + 2.0 * np.kron(np.eye(H), R)
+        tail = np.cumsum(c[::-1], axis=0)[::-1]  # tail[j] = sum_{k >= j} c(k)
+        g = 2.0 * (tail[1:] @ Q @ B).reshape(-1)  # g_j = 2 B'Q sum_{k > j} c(k)
+        return Hm, g
+    G = np.zeros((H, NPOSE, H, NU))  # G[k-1, :, j, :] = B(j) for j < k: e(k) = c(k) + G[k-1] x
+    for k in range(1, H + 1):
+        G[k - 1, :, :k, :] = B[:k].transpose(1, 0, 2)
+    G = G.reshape(H * NPOSE, H * NU)
+    QG = np.einsum("ij,kjn->kin", Q, G.reshape(H, NPOSE, H * NU)).reshape(H * NPOSE, H * NU)
+    Hm = 2.0 * G.T @ QG + 2.0 * np.kron(np.eye(H), R)
+    g = 2.0 * QG.T @ c[1:].reshape(-1)
+    return Hm, g
+
+
+@lru_cache(maxsize=16)
+def _joint_rows(H: int, bidx: tuple[int, ...], dt: float) -> np.ndarray:
+    """(H nb, 9H) rows ``dt sum_{j<k} u[1 + i](j)`` for k = 1..H and the bounded joints ``bidx``."""
+    nb = len(bidx)
+    A = np.zeros((H, nb, H, NU))
+    for r, i in enumerate(bidx):
+        for k in range(1, H + 1):
+            A[k - 1, r, :k, 1 + i] = dt
+    A = A.reshape(H * nb, H * NU)
+    A.flags.writeable = False
+    return A
 
 
 @lru_cache(maxsize=64)
@@ -270,13 +332,15 @@ def solve_constrained(
     limits=None,
     dt: float = 0.1,
     solver: str = "daqp",
+    u_offset: np.ndarray | None = None,
 ) -> ConstrainedSolution:
     """Minimise the open-loop expected cost of problem (5) for one candidate under limits.
 
     Parameters
     ----------
-    B : (6, 9) ndarray
-        Input matrix ``B(theta_bar)`` (:func:`services.planner.riccati.input_matrix`).
+    B : (6, 9) or (H, 6, 9) ndarray
+        Input matrix ``B(theta_bar)`` (:func:`services.planner.riccati.input_matrix`), or one
+        per step ``B(k)`` (linearised along the predicted joint path).
     d : (H, 6) ndarray
         Mean increments ``r~(k) - r~(k+1) - D alpha`` (:func:`services.planner.riccati.increments`).
     e0 : (6,) ndarray
@@ -298,6 +362,10 @@ def solve_constrained(
         Control period (s) used to integrate joint positions.
     solver : {"daqp", "qpoases"}
         CasADi conic plugin (both exact active-set solvers).
+    u_offset : (H, 9) ndarray, optional
+        Known velocity added to every input (the pose transition): the box bounds
+        ``u + u_offset`` and the joint path integrates ``u + u_offset``; ``u`` is what is solved
+        for (the tracking part). None: zero.
 
     Returns
     -------
@@ -318,28 +386,19 @@ def solve_constrained(
         raise DarcValueError(f"weights: expected a CostWeights but found {type(weights).__name__}")
     if not isinstance(dist, Disturbance):
         raise DarcValueError(f"dist: expected a Disturbance but found {type(dist).__name__}")
-    B = check_array("B", B, (NPOSE, NU))
     d = check_array("d", d, (None, NPOSE))
     H = check_horizon(d.shape[0])
+    B = _check_B(B, H)
     e0 = check_array("e0", e0, (NPOSE,))
     cH = float(check_array("cH", cH, ()))
+    off = np.zeros((H, NU)) if u_offset is None else check_array("u_offset", u_offset, (H, NU))
     dt_ = float(check_array("dt", dt, ()))
     if dt_ <= 0:
         raise DarcValueError(f"dt: expected a value > 0 but found {dt_}")
     n = H * NU
     Q, R = weights.Q, weights.R
 
-    # ---- condensed objective 0.5 x'Hx + g'x + const, x = vec(u) (row-major: x[9j:9j+9] = u(j))
-    # mean path e(k) = c(k) + sum_{j<k} B u(j), c(k) = e0 + sum_{j<k} d(j)
-    c = np.empty((H + 1, NPOSE))
-    c[0] = e0
-    c[1:] = e0 + np.cumsum(d, axis=0)
-    BQB = B.T @ Q @ B
-    idx = np.arange(H)
-    weight = H - np.maximum.outer(idx, idx)  # number of k > max(i, j)
-    Hm = 2.0 * np.kron(weight, BQB) + 2.0 * np.kron(np.eye(H), R)
-    tail = np.cumsum(c[::-1], axis=0)[::-1]  # tail[j] = sum_{k >= j} c(k)
-    g = 2.0 * (tail[1:] @ Q @ B).reshape(-1)  # g_j = 2 B'Q sum_{k > j} c(k)
+    Hm, g = _condensed(B, d, e0, Q, R)
 
     # ---- bounds
     if u_max is None:
@@ -350,8 +409,11 @@ def solve_constrained(
         umax = check_array("u_max", u_max, (NU,), finite=False)
         if np.any(np.isnan(umax)) or np.any(umax <= 0):
             raise DarcValueError(f"u_max: expected values > 0 (inf allowed) but found {umax}")
-        ubx = np.tile(umax, H)
-        lbx = -ubx
+        ubx = np.tile(umax, H) - off.reshape(-1)
+        lbx = -np.tile(umax, H) - off.reshape(-1)
+        if np.any(lbx > ubx):
+            raise DarcValueError(f"u_offset: expected |u_offset| <= u_max but found max |u_offset| / u_max = "
+                                 f"{np.max(np.abs(off) / umax):.4g}")
 
     # ---- joint-position rows
     if (theta_bar is None) != (limits is None):
@@ -360,13 +422,10 @@ def solve_constrained(
     if theta_bar is not None:
         th = check_array("theta_bar", theta_bar, (NTHETA,))
         lower, upper, bidx = _check_limits(limits, th)
-        nb = len(bidx)
-        A = np.zeros((H * nb, n))
-        for k in range(1, H + 1):
-            for r, i in enumerate(bidx):
-                A[(k - 1) * nb + r, [j * NU + 1 + i for j in range(k)]] = dt_
-        lba = np.tile(lower[bidx] - th[bidx], H)
-        uba = np.tile(upper[bidx] - th[bidx], H)
+        A = _joint_rows(H, tuple(int(i) for i in bidx), dt_)
+        drift = dt_ * np.cumsum(off[:, 1:], axis=0)[:, bidx].reshape(-1)  # the offset's own joint motion
+        lba = np.tile(lower[bidx] - th[bidx], H) - drift
+        uba = np.tile(upper[bidx] - th[bidx], H) - drift
     else:
         th, bidx = None, np.empty(0, dtype=int)
         A = np.zeros((0, n))
@@ -381,7 +440,7 @@ def solve_constrained(
     active = False
     if umax is not None:
         fin = np.isfinite(ubx)
-        active |= bool(np.any(np.abs(x[fin]) >= ubx[fin] - ACTIVE_TOL))
+        active |= bool(np.any(x[fin] >= ubx[fin] - ACTIVE_TOL) or np.any(x[fin] <= lbx[fin] + ACTIVE_TOL))
     if A.shape[0]:
         Ax = A @ x
         active |= bool(np.any(Ax - lba <= ACTIVE_TOL) or np.any(uba - Ax <= ACTIVE_TOL))

@@ -13,8 +13,9 @@ from typing import TYPE_CHECKING, Callable, NamedTuple
 import numpy as np
 
 from services.domain.candidates import CandidateSet
-from services.domain.errors import DarcValueError
+from services.domain.errors import DarcValueError, Rejected
 from services.domain.robot import NPOSE
+from services.domain.steps import NEW_EPISODE_GAP, STEP_WINDOW, EpisodeClock
 
 if TYPE_CHECKING:
     from services.planner.core import Planner
@@ -49,36 +50,43 @@ class Inputs:
     """The reference inputs: the forecast of each of the last ``keep`` steps and the last two
     observed human poses, each stamped with its arrival time (``clock``, s). Fed by the
     subscription threads (:meth:`on_forecast`, :meth:`on_human`), read by the control step and
-    the plan queries."""
+    the plan queries. With an ``episode`` clock, the human poses drive it (with the states) and
+    an input outside its step window is rejected (:class:`~services.domain.errors.Rejected`,
+    ``stale`` or ``future``); a new episode drops the old one's inputs, and the store keeps only
+    the inputs inside the window (:meth:`keep_window`), never more than ``keep`` forecasts."""
 
-    def __init__(self, clock: Callable[[], float] = time.monotonic, keep: int = 50):
-        self.clock, self.keep = clock, keep
+    def __init__(self, clock: Callable[[], float] = time.monotonic, keep: int = 2 * STEP_WINDOW + 1,
+                 episode: EpisodeClock | None = None):
+        self.clock, self.keep, self.episode = clock, keep, episode
         self.cv = threading.Condition()
-        self._forecasts: dict[int, tuple[float, dict]] = {}
-        self._latest: dict | None = None
+        self._forecasts: dict[int, tuple[float, dict]] = {}  # step -> (arrival, msg), oldest arrival first
         self._human: list[tuple[float, dict]] = []
 
     def on_forecast(self, msg: dict) -> None:
         """A forecast message (step, observed (6,), poses (n, 6), ...)."""
-        k = msg["step"]
+        k, now = msg["step"], self.clock()
+        if self.episode is not None:
+            self.episode.check("forecast", k, msg["t"], now)
         with self.cv:
-            self._forecasts[k] = (self.clock(), msg)
-            for old in [s for s in self._forecasts if s < k - self.keep]:
-                del self._forecasts[old]
-            if self._latest is None or k >= self._latest["step"]:
-                self._latest = msg
+            self._forecasts.pop(k, None)
+            self._forecasts[k] = (now, msg)
+            while len(self._forecasts) > self.keep:
+                del self._forecasts[next(iter(self._forecasts))]
             self.cv.notify_all()
 
     def on_human(self, msg: dict) -> None:
         """A human_pose message (step, t, pose (6,))."""
+        now = self.clock()
+        if self.episode is not None and self.episode.admit("human pose", msg["step"], msg["t"], now):
+            self.drop_before(self.episode.started)
         with self.cv:
-            self._human = (self._human + [(self.clock(), msg)])[-2:]
+            self._human = (self._human + [(now, msg)])[-2:]
             self.cv.notify_all()
 
     def latest_forecast(self) -> dict | None:
-        """The forecast of the highest step received (the plan queries' default reference)."""
+        """The forecast received last among those kept (the plan queries' default reference)."""
         with self.cv:
-            return self._latest
+            return next(reversed(self._forecasts.values()))[1] if self._forecasts else None
 
     def human_poses(self) -> list[dict]:
         """The last (up to) two human_pose messages, oldest first."""
@@ -103,7 +111,12 @@ class Inputs:
         with self.cv:
             self._forecasts = {k: v for k, v in self._forecasts.items() if v[0] >= t}
             self._human = [h for h in self._human if h[0] >= t]
-            self._latest = self._forecasts[max(self._forecasts)][1] if self._forecasts else None
+
+    def keep_window(self, in_window: Callable[[int], bool]) -> None:
+        """Forget every input whose step is not ``in_window(step)`` (the episode clock moved)."""
+        with self.cv:
+            self._forecasts = {k: v for k, v in self._forecasts.items() if in_window(k)}
+            self._human = [h for h in self._human if in_window(h[1]["step"])]
 
 
 # ---------------------------------------------------------------------------- health
@@ -180,32 +193,42 @@ def _done(value) -> Future:
 class ControlStep:
     """The planner's control step, Algorithm 1 around its inputs; no network.
 
-    For each robot_state (:meth:`step`): reject it if stale, draw its candidates (``prefetch``
-    or the planner's generator), wait up to ``forecast_timeout`` s for the forecast of its step,
-    build the window ``[r(k), forecast(k+1..k+H)]`` (constant-velocity extrapolation of the
-    last two human poses without a forecast), plan, and build the command; after it is
-    published, start the speculative draw of the next step. The sources' health
+    For each robot_state (:meth:`step`): reject it if outside the step window, draw its
+    candidates (``prefetch`` or the planner's generator), wait up to ``forecast_timeout`` s for
+    the forecast of its step, build the window ``[r(k), forecast(k+1..k+H)]``
+    (constant-velocity extrapolation of the last two human poses without a forecast), plan, and
+    build the command; after it is published, start the speculative draw of the next step. The sources' health
     (:attr:`health`) is what the service's health reports (:meth:`status`).
 
-    A state older than the last one seen is stale, unless ``new_episode_gap`` s (``clock``)
-    passed without states: then it starts a new episode (the simulator restarted) and the
-    inputs of the old one are dropped. :meth:`step` runs on one thread (the state
-    subscription's worker); the inputs and the health take any thread.
+    States, forecasts and human poses are taken only inside the step window of the current
+    episode step, the newest of the human poses and states taken
+    (:class:`~services.domain.steps.EpisodeClock`, ``window`` W steps): a state more than W
+    steps ahead, or older than the last one planned, is rejected (``future``, ``stale``) and
+    plans nothing; a new episode (the first message, one after ``new_episode_gap`` s without
+    any, or a run of consecutive out-of-window steps: the simulator restarted) drops the inputs
+    of the old one. :meth:`step` runs on one thread (the
+    state subscription's worker); the inputs and the health take any thread.
     """
 
     def __init__(self, planner: Planner, prefetch: CandidatePrefetch | None = None, *,
                  health: SourceHealth | None = None, forecast_timeout: float = 2.0,
                  publish_candidates: bool = False, predictor_alive: threading.Event | None = None,
-                 stopping: Callable[[], bool] = lambda: False, new_episode_gap: float = 1.0,
-                 clock: Callable[[], float] = time.monotonic):
+                 stopping: Callable[[], bool] = lambda: False, new_episode_gap: float = NEW_EPISODE_GAP,
+                 window: int = STEP_WINDOW, clock: Callable[[], float] = time.monotonic):
         self.planner, self.prefetch = planner, prefetch
         self.health = health if health is not None else SourceHealth()
-        self.inputs = Inputs(clock)
+        self.episode = EpisodeClock(planner.config.dt, window, new_episode_gap)
+        self.inputs = Inputs(clock, 2 * window + 1, self.episode)
         self.forecast_timeout, self.publish_candidates = forecast_timeout, publish_candidates
         self.predictor_alive, self.stopping = predictor_alive, stopping
-        self.new_episode_gap, self.clock = new_episode_gap, clock
-        self.episodes = 0
-        self._last: tuple[int, float] | None = None  # (step, clock time) of the last state taken
+        self.clock = clock
+        self._last: tuple[int, float] | None = None  # (step, clock time) of the last state planned
+        self._episode = 0  # the episode _last belongs to
+
+    @property
+    def episodes(self) -> int:
+        """Episodes started so far (the first state starts one)."""
+        return self.episode.episodes
 
     # the shell's subscriptions, plan queries and health
     def on_forecast(self, msg: dict) -> None:
@@ -224,9 +247,9 @@ class ControlStep:
     def step(self, state: dict, publish: Callable[[dict], None] | None = None) -> StepResult:
         """One robot_state message -> :class:`StepResult`; ``publish(command)`` is called
         before the next step's speculative draw starts."""
-        stale = self._admit(state["step"])
-        if stale:
-            return StepResult(None, {}, [], {}, ("stale", stale), theta0_of(state))
+        refused = self._admit(state)
+        if refused is not None:
+            return StepResult(None, {}, [], {}, refused, theta0_of(state))
         res = self._gather_and_decide(state)
         if res.command is not None:
             if publish is not None:
@@ -259,21 +282,29 @@ class ControlStep:
         return StepResult(cmd, reasons, notes, ms, None, theta0)
 
     # ------------------------------------------------------------------ parts of a step
-    def _admit(self, k: int) -> str:
-        """'' if state ``k`` is to be planned, else why it is stale."""
-        now = self.clock()
+    def _admit(self, state: dict) -> tuple[str, str] | None:
+        """None if ``state`` is to be planned, else (reason, message): outside the window, or
+        older than the last state planned (``stale``)."""
+        k, now, ep = state["step"], self.clock(), self.episode
+        anchor = ep.latest()
+        # back to the last state planned: the human poses may have moved the episode step on
+        behind = ep.window if self._last is None or anchor is None else min(ep.window, max(0, anchor - self._last[0]))
+        try:
+            ep.admit("state", k, state["t"], now, behind=behind)
+        except Rejected as exc:
+            return exc.reason, str(exc)
+        if ep.episodes != self._episode:  # begun by this state or by a human pose
+            if self._episode:
+                log.info("state %d: new episode (%d so far)", k, ep.episodes)
+                self.inputs.drop_before(ep.started)  # the inputs before the first one are kept (window permitting)
+            self.planner.reset()  # no pose transition carried over from the last episode
+            self._episode, self._last = ep.episodes, None
         if self._last is not None and k < self._last[0]:
-            idle = now - self._last[1]
-            if idle < self.new_episode_gap:
-                return (f"state {k}: expected step >= {self._last[0]} (the last one planned), or a new episode after "
-                        f">= {self.new_episode_gap} s without states, but found step {k} after {idle:.3f} s")
-            log.info("state %d after %.1f s without states (last step %d): new episode", k, idle, self._last[0])
-            self.inputs.drop_before(now - idle / 2)
-            self.episodes += 1
-        elif self._last is None:
-            self.episodes += 1
+            return "stale", (f"state {k}: expected step >= {self._last[0]} (the last one planned) but found step {k} "
+                             f"after {now - self._last[1]:.3f} s")
         self._last = (k, now)
-        return ""
+        self.inputs.keep_window(ep.in_window)
+        return None
 
     def _gather_and_decide(self, state: dict) -> StepResult:
         """Candidates drawn while the forecast is on its way, then :meth:`decide`."""

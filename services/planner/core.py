@@ -11,6 +11,14 @@ One call of :meth:`Planner.plan` does, for the current configuration ``theta0`` 
    result says whether it exceeds the robot's limits).
 
 The six methods of the paper's Table 3 are configurations of the same code (:data:`METHODS`).
+
+Two named variants (:data:`VARIANTS`, DESIGN decision 9, docs/DECISIONS.md "9. Executing the
+pose change"): ``paper`` is Algorithm 1 as printed (tau = dt, c(H) = kappa |theta_bar - theta0|^2
++ w_theta exp(...), no memory between steps, closed-form u*); ``darc``, the product's default,
+prices a pose change at what eq. (20) charges for executing it, spreads it over several steps
+in the null space within the velocity limits, keeps the previous theta_bar* as a candidate,
+sees the joint limits in the choice of candidate (a per-joint barrier in c(H)) and in the
+tracking (a QP over the velocity and joint-position limits when the closed form would break one).
 """
 
 from __future__ import annotations
@@ -22,7 +30,7 @@ from typing import NamedTuple
 import numpy as np
 
 from services.domain import cost, human
-from services.domain.candidates import CandidateGenerator
+from services.domain.candidates import CandidateGenerator, dls_refine
 from services.domain.cost import CostWeights
 from services.domain.errors import DarcValueError, check_array
 from services.domain.human import Disturbance
@@ -76,6 +84,51 @@ def get_method(name: str) -> Method:
 
 
 @dataclass(frozen=True)
+class Variant:
+    """What a named variant sets; a :class:`PlannerConfig` field left None takes it.
+
+    tau : s over which a pose change is commanded (None: dt, the paper's one period).
+    solver : 'closed_form' (eq. (9)) or 'qp' (velocity and joint-position limits).
+    carry_over : the previous step's theta_bar* stays a candidate (refined onto the current pose).
+    price : 'kappa' (c(H) charges kappa |dtheta|^2, the paper) or 'executed' (c(H) charges what
+        eq. (20) will charge for executing the change at tau, :func:`transition_weight`).
+    limit_weight : weight of the per-joint limit barrier in c(H) (:func:`limit_barrier`; 0: off).
+    relinearise : u*(0:H-1) with B(k) along the predicted joint path instead of B(theta_bar).
+    spread : the change is executed a step of ``dtheta dt / tau`` at a time, capped at
+        ``transition_speed`` of the velocity limits and refined onto the current end-effector
+        pose (:data:`POSE_TOL`); False: ``u_bar = dtheta / tau`` as printed.
+    """
+
+    tau: float | None
+    solver: str
+    carry_over: bool
+    price: str
+    limit_weight: float
+    relinearise: bool
+    spread: bool
+
+
+VARIANTS: dict[str, Variant] = {
+    "paper": Variant(tau=None, solver="closed_form", carry_over=False, price="kappa", limit_weight=0.0,
+                     relinearise=False, spread=False),
+    "darc": Variant(tau=0.5, solver="qp", carry_over=True, price="executed", limit_weight=0.3,
+                    relinearise=False, spread=True),
+}
+"""The paper's literal method and the product's default (docs/DECISIONS.md, decision 9)."""
+
+VARIANT_FIELDS = ("tau", "solver", "carry_over", "price", "limit_weight", "relinearise", "spread")
+"""PlannerConfig fields whose None means 'as the variant says'."""
+
+POSE_TOL = 1e-4
+"""Max-abs pose error (m or rad) a refined configuration may keep: a carried-over candidate and
+each step of a transition stay this close to the current end-effector pose (the null-space
+generator's tolerance; the CVAE's refinement lands within 1e-9)."""
+
+FINISH_TOL = 1e-3
+"""A transition with at most this much left (rad, max-abs) is finished in one step."""
+
+
+@dataclass(frozen=True)
 class PlannerConfig:
     """Planner settings (paper Section 5.2 defaults for the N experiments).
 
@@ -90,13 +143,21 @@ class PlannerConfig:
     planner (the sampler service, or ``services.inprocess``): 'cvae' (refined onto the exact
     pose), 'cvae-raw' (the paper's filter only) or 'nullspace' (the stand-in). evaluator : ``compiled``
     (numba kernel) or ``numpy``. solver : ``closed_form`` (eq. (9)) or ``qp`` (CasADi QP with
-    the robot's velocity limits for the chosen candidate).
+    the robot's velocity and joint-position limits for the chosen candidate, solved when the
+    closed form would break a limit).
+
+    variant : 'darc' (default) or 'paper' (:data:`VARIANTS`); ``tau``, ``solver``,
+    ``carry_over``, ``price``, ``limit_weight``, ``relinearise`` and ``spread`` left None take the variant's
+    value (:class:`Variant`), a value given here overrides it. limit_margin : rad from a limit
+    at which the barrier starts. transition_speed : fraction of each joint's velocity limit a
+    pose transition may use per step (the rest is left to tracking).
     """
 
     method: str = "PO-HU"
     H: int = 8
     dt: float = cost.DT
-    tau: float = cost.DT
+    variant: str = "darc"
+    tau: float | None = None
     q_weight: float = cost.Q_WEIGHT
     r_weight: float = 1.0
     kappa: float = 1.0
@@ -106,12 +167,26 @@ class PlannerConfig:
     eta: float = human.ETA
     sigma_is_std: bool = True
     evaluator: str = "compiled"
-    solver: str = "closed_form"
+    solver: str | None = None
     include_current: bool = True
     drift: str = "add"
     generator: str = "cvae"
+    carry_over: bool | None = None
+    price: str | None = None
+    limit_weight: float | None = None
+    relinearise: bool | None = None
+    spread: bool | None = None
+    limit_margin: float = 0.3
+    transition_speed: float = 0.5
 
     def __post_init__(self):
+        if self.variant not in VARIANTS:
+            raise DarcValueError(f"variant: expected one of {sorted(VARIANTS)} but found {self.variant!r}")
+        v = VARIANTS[self.variant]
+        for name in VARIANT_FIELDS:
+            if getattr(self, name) is None:
+                value = getattr(v, name)
+                object.__setattr__(self, name, self.dt if name == "tau" and value is None else value)
         get_method(self.method)
         riccati.check_horizon(self.H)
         for name in ("dt", "tau"):
@@ -126,6 +201,20 @@ class PlannerConfig:
             raise DarcValueError(f"solver: expected 'closed_form' or 'qp' but found {self.solver!r}")
         if not (np.isfinite(self.eta) and self.eta >= 0):
             raise DarcValueError(f"eta: expected a finite value >= 0 but found {self.eta}")
+        self._check_variant_fields()
+
+    def _check_variant_fields(self) -> None:
+        if self.price not in ("kappa", "executed"):
+            raise DarcValueError(f"price: expected 'kappa' or 'executed' but found {self.price!r}")
+        for name in ("carry_over", "relinearise", "spread"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise DarcValueError(f"{name}: expected a bool but found {getattr(self, name)!r}")
+        if not (np.isfinite(self.limit_weight) and self.limit_weight >= 0):
+            raise DarcValueError(f"limit_weight: expected a finite value >= 0 but found {self.limit_weight}")
+        if not (np.isfinite(self.limit_margin) and self.limit_margin > 0):
+            raise DarcValueError(f"limit_margin: expected a finite value > 0 but found {self.limit_margin}")
+        if not (np.isfinite(self.transition_speed) and 0 < self.transition_speed <= 1):
+            raise DarcValueError(f"transition_speed: expected a value in (0, 1] but found {self.transition_speed}")
 
     def weights(self) -> CostWeights:
         return CostWeights(Q=self.q_weight * np.eye(NPOSE), R=self.r_weight * np.eye(NU),
@@ -193,6 +282,46 @@ def terminal_cost(theta_bar: np.ndarray, theta0: np.ndarray, model: FetchModel, 
     return kappa * np.sum(delta**2, axis=1) + w_theta * np.exp(-np.sum(dist**2, axis=1))
 
 
+def wrapped_delta(theta_bar: np.ndarray, theta0: np.ndarray, model: FetchModel) -> np.ndarray:
+    """``theta_bar - theta0`` with phi and the continuous joints wrapped; (N, 8) or (8,)."""
+    delta = np.array(theta_bar, dtype=float) - theta0
+    cont = model.limits.continuous
+    delta[..., cont] = wrap_angle(delta[..., cont])
+    return delta
+
+
+def transition_weight(R: np.ndarray, kappa: float, tau: float, dt: float) -> np.ndarray:
+    """W (8, 8): eq. (20) charges ``dtheta' W dtheta`` for executing a pose change dtheta at tau.
+
+    R : (9, 9) the control weight (its joint block R[1:, 1:] weighs u_bar). A change executed
+    a fraction dt / tau of what is left per step leaves ``rho^k dtheta`` after k steps,
+    ``rho = max(0, 1 - dt / tau)``; step k is charged ``|u_bar(k)|^2_R = |rho^k dtheta / tau|^2_R``
+    in the control term and ``kappa |rho^k dtheta|^2`` in the pose term, so in total
+
+        W = (R[1:, 1:] / tau^2 + kappa I) / (1 - rho^2).
+
+    tau = dt gives ``R / dt^2 + kappa I`` (101 I for the paper's weights: the issue's
+    'executed price'); tau = 1 s gives about 10.5 I.
+    """
+    rho = max(0.0, 1.0 - dt / tau)
+    return (np.asarray(R, dtype=float)[1:, 1:] / tau**2 + kappa * np.eye(NTHETA)) / (1.0 - rho**2)
+
+
+def limit_barrier(theta_bar: np.ndarray, model: FetchModel, margin: float) -> np.ndarray:
+    """Per-joint limit barrier ``sum_i max(0, 1 - m_i / margin)^2`` over the bounded joints.
+
+    theta_bar : (N, 8) -> (N,). ``m_i`` is joint i's distance (rad) to its nearer limit; phi and
+    the continuous joints have none. 0 for a configuration ``margin`` or more from every limit,
+    1 per joint at its limit. Unlike the paper's ``exp(-|theta_lim - theta_bar|^2)`` of the whole
+    vector it is felt as soon as one joint comes near a limit.
+    """
+    lim = model.limits
+    b = ~lim.continuous
+    th = np.asarray(theta_bar, dtype=float)[:, b]
+    m = np.minimum(th - lim.lower[b], lim.upper[b] - th)
+    return np.sum(np.clip(1.0 - m / margin, 0.0, None) ** 2, axis=1)
+
+
 def candidate_seed(seed: int, step: int) -> int:
     """The integer seed of step ``step``'s candidate draw in an episode seeded ``seed``.
 
@@ -203,9 +332,11 @@ def candidate_seed(seed: int, step: int) -> int:
 
 
 class Planner:
-    """Algorithm 1 over a candidate generator. Stateless apart from the step counter used by
-    periodic pose optimisation (``pPO``) and the episode seed from which each step's candidate
-    draw is seeded (:func:`candidate_seed`)."""
+    """Algorithm 1 over a candidate generator. Holds the step counter used by periodic pose
+    optimisation (``pPO``), the episode seed from which each step's candidate draw is seeded
+    (:func:`candidate_seed`) and, with ``carry_over``, the previous step's theta_bar* (the
+    pose transition under way); :meth:`reset` clears them. A plan on explicit ``candidates``
+    neither reads nor changes that state."""
 
     def __init__(self, config: PlannerConfig, model: FetchModel | None = None,
                  generator: CandidateGenerator | None = None, seed: int = 0,
@@ -226,46 +357,72 @@ class Planner:
         else:
             self.dist = self.dist_true
         self._Rinv = np.linalg.inv(self.weights.R)
+        self._W = transition_weight(self.weights.R, self.weights.kappa, config.tau, config.dt)
         self._evaluate = riccati.EVALUATORS[config.evaluator]
         self._DSD = np.ascontiguousarray(self.dist.D @ self.dist.Sigma @ self.dist.D.T)
         self._fused = FusedEvaluator(self.model) if config.evaluator == "compiled" else None
         self.step = 0
+        self.target: np.ndarray | None = None  # theta_bar* of the transition under way (carry_over)
         if self._fused is not None:  # load the compiled kernels now, not on the first plan
             th = np.zeros(NTHETA)
             self.evaluate(th[None], th, np.zeros(2), np.zeros((config.H + 1, NPOSE)))
             riccati.rollout_compiled(np.eye(NPOSE, NU), np.zeros((1, NPOSE)), np.zeros(NPOSE), self.weights, Rinv=self._Rinv)
 
     def reset(self, seed: int | None = None) -> None:
+        """A new episode: step 0, no transition under way (and the seed, if given)."""
         self.step = 0
+        self.target = None
         if seed is not None:
             self.seed = int(seed)
 
+    # ------------------------------------------------------------------ evaluation
     def evaluate(self, cand: np.ndarray, theta0: np.ndarray, base_xy: np.ndarray,
                  r_window: np.ndarray) -> "Evaluation":
         """Steps 4-10 of Algorithm 1 for a whole candidate set in one call.
 
         cand : (N, 8), theta0 : (8,), base_xy : (2,), r_window : (H+1, 6) -> :class:`Evaluation`
         with J* : (N,) and the per-candidate B : (N, 6, 9), e0 : (N, 6), cH : (N,), d : (H, 6).
+        c(H) is the paper's with ``price='kappa'`` and no limit barrier; otherwise the
+        variant's terms (:meth:`variant_terminal`) replace kappa |dtheta|^2 (J* is linear in c(H)).
         """
         cfg = self.config
+        kappa = self.weights.kappa if cfg.price == "kappa" else 0.0
         if self._fused is not None:
             d = riccati.increments(r_window, self.dist)
             J_star, B, e0, cH = self._fused(np.ascontiguousarray(cand, dtype=float), theta0, base_xy,
-                                            r_window[0], d, cfg.dt, self.weights.kappa, self.weights.w_theta,
+                                            r_window[0], d, cfg.dt, kappa, self.weights.w_theta,
                                             self._Rinv, self.weights.Q, self._DSD)
-            return Evaluation(J_star, int(np.argmin(J_star)), B, e0, d, cH)
-        s, J = self.model.fk_jacobian(cand)
-        B = riccati.input_matrix(cand[:, 0], J, cfg.dt)
-        s[:, :2] += base_xy
-        e0 = riccati.pose_error(s, r_window[0])
-        d = riccati.increments(r_window, self.dist)
-        cH = terminal_cost(cand, theta0, self.model, self.weights.kappa, self.weights.w_theta)
-        if self._evaluate is riccati.evaluate_compiled:
-            J_star = riccati.evaluate_compiled(B, d, e0, self.weights, self.dist, cH, Rinv=self._Rinv)
         else:
-            J_star = self._evaluate(B, d, e0, self.weights, self.dist, cH)
+            s, J = self.model.fk_jacobian(cand)
+            B = riccati.input_matrix(cand[:, 0], J, cfg.dt)
+            s[:, :2] += base_xy
+            e0 = riccati.pose_error(s, r_window[0])
+            d = riccati.increments(r_window, self.dist)
+            cH = terminal_cost(cand, theta0, self.model, kappa, self.weights.w_theta)
+            if self._evaluate is riccati.evaluate_compiled:
+                J_star = riccati.evaluate_compiled(B, d, e0, self.weights, self.dist, cH, Rinv=self._Rinv)
+            else:
+                J_star = self._evaluate(B, d, e0, self.weights, self.dist, cH)
+        extra = self.variant_terminal(cand, theta0)
+        if extra is not None:
+            J_star, cH = J_star + extra, cH + extra
         return Evaluation(J_star, int(np.argmin(J_star)), B, e0, d, cH)
 
+    def variant_terminal(self, cand: np.ndarray, theta0: np.ndarray) -> np.ndarray | None:
+        """The variant's part of c(H), (N,): ``dtheta' W dtheta`` (:func:`transition_weight`) with
+        ``price='executed'`` plus ``limit_weight * limit_barrier``; None when neither is on."""
+        cfg = self.config
+        if cfg.price == "kappa" and cfg.limit_weight == 0:
+            return None
+        extra = np.zeros(len(cand))
+        if cfg.price == "executed":
+            delta = wrapped_delta(cand, theta0, self.model)
+            extra += np.einsum("ni,ij,nj->n", delta, self._W, delta)
+        if cfg.limit_weight > 0:
+            extra += cfg.limit_weight * limit_barrier(cand, self.model, cfg.limit_margin)
+        return extra
+
+    # ------------------------------------------------------------------ candidates
     def wants_candidates(self, step: int | None = None) -> bool:
         """Whether step ``step`` (default ``self.step``) evaluates a candidate set from the generator."""
         step = self.step if step is None else step
@@ -282,6 +439,126 @@ class Planner:
                                  "but the Planner was built without one")
         return self.generator.generate(theta0, self.method.n_candidates, candidate_seed(self.seed, step))
 
+    def carried(self, theta0: np.ndarray) -> np.ndarray | None:
+        """The transition's target refined onto the current pose ``f(theta0)`` (8,), or None (no
+        transition under way, or the target no longer within limits and :data:`POSE_TOL`)."""
+        if self.target is None:
+            return None
+        th, err = dls_refine(self.model, self.target[None], self.model.fk(theta0), iters=3)
+        if np.max(np.abs(err)) > POSE_TOL or not self.model.within_limits(th)[0]:
+            self.target = None
+            return None
+        return th[0]
+
+    def _candidate_rows(self, theta0, candidates, pregenerated):
+        """(cand (N, 8), pose_optimised, note, fallback, stateful) of one plan."""
+        if candidates is not None:
+            cand = check_array("candidates", candidates, (None, NTHETA))
+            if len(cand) == 0:
+                raise DarcValueError("candidates: expected at least one row but found shape (0, 8)")
+            return cand, True, "", False, False
+        do_po, note, fallback = self.wants_candidates(), "", False
+        if do_po:
+            cs = pregenerated if pregenerated is not None else self.candidate_set(theta0)
+            cand, note, fallback = cs.theta, cs.note, cs.fallback
+            if self.config.include_current and not cs.fallback:
+                cand = np.vstack([theta0[None], cand])
+        else:
+            cand = theta0[None]
+        carry = self.carried(theta0) if self.config.carry_over and self.method.pose_optimisation else None
+        if carry is not None:
+            cand = np.vstack([cand[:1], carry[None], cand[1:]])
+            do_po = True
+        return cand, do_po, note, fallback, True
+
+    # ------------------------------------------------------------------ execution
+    def transition(self, theta0: np.ndarray, theta_bar: np.ndarray) -> np.ndarray:
+        """u_bar (8,): this step's pose control toward ``theta_bar``.
+
+        Without ``spread``: ``(theta_bar - theta0) / tau`` (Algorithm 1, line 13). With it: a
+        step of ``dtheta dt / tau`` (all of dtheta once at most :data:`FINISH_TOL` is left),
+        scaled to at most ``transition_speed`` of every joint's velocity limit, refined onto
+        ``f(theta0)``; halved until the refined step keeps the pose within :data:`POSE_TOL`,
+        the joint limits and that speed (zero after four tries), so a transition moves in the
+        null space only.
+        """
+        cfg = self.config
+        delta = wrapped_delta(theta_bar, theta0, self.model)
+        if not cfg.spread:
+            return delta / cfg.tau
+        if not np.any(delta):
+            return delta
+        step = delta if np.max(np.abs(delta)) <= FINISH_TOL else delta * min(1.0, cfg.dt / cfg.tau)
+        cap = cfg.transition_speed * self.model.limits.u_max[1:] * cfg.dt
+        step = step / max(1.0, float(np.max(np.abs(step) / (0.9 * cap))))  # headroom for the refinement
+        s0 = self.model.fk(theta0)
+        for _ in range(4):
+            mid, err = dls_refine(self.model, (theta0 + step)[None], s0, iters=3)
+            moved = wrapped_delta(mid[0], theta0, self.model)
+            if np.max(np.abs(err)) <= POSE_TOL and self.model.within_limits(mid)[0] and np.all(np.abs(moved) <= cap):
+                return moved / cfg.dt
+            step = step / 2
+        return np.zeros(NTHETA)
+
+    def offsets(self, u_bar: np.ndarray) -> np.ndarray:
+        """(H, 9) pose-control velocity expected on each input of the horizon: u_bar now, then
+        (``spread``) ``rho^k u_bar`` with ``rho = 1 - dt / tau`` (none after step 0 otherwise)."""
+        cfg = self.config
+        off = np.zeros((cfg.H, NU))
+        rho = max(0.0, 1.0 - cfg.dt / cfg.tau) if cfg.spread else 0.0
+        off[:, 1:] = u_bar[None] * rho ** np.arange(cfg.H)[:, None]
+        return off
+
+    def joint_path(self, theta0: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """(H+1, 8) configurations under inputs u (H, 9) from theta0, each step as the plant
+        (:meth:`FetchModel.integrate`: velocity and position limits)."""
+        path = np.empty((len(u) + 1, NTHETA))
+        path[0] = theta0
+        for k in range(len(u)):
+            path[k + 1], _ = self.model.integrate(path[k], u[k], self.config.dt)
+        return path
+
+    def feasible(self, theta0: np.ndarray, u_total: np.ndarray) -> bool:
+        """Whether inputs u_total (H, 9) keep within the velocity limits and take no bounded joint
+        past its limits (the QP's constraints)."""
+        lim = self.model.limits
+        if np.any(np.abs(u_total) > lim.u_max):
+            return False
+        b = ~lim.continuous
+        path = theta0[b] + self.config.dt * np.cumsum(u_total[:, 1:][:, b], axis=0)
+        return bool(np.all(path >= lim.lower[b]) and np.all(path <= lim.upper[b]))
+
+    def tracking(self, theta0: np.ndarray, ev: "Evaluation", u_bar: np.ndarray) -> np.ndarray:
+        """u*(0:H-1) (H, 9), the tracking part for the chosen candidate ``ev.index``.
+
+        Closed form (9) with B(theta_bar), or with ``relinearise`` B(k) along the joint path
+        that the first pass predicts; with ``solver='qp'`` the CasADi QP over the velocity and
+        joint-position limits (the pose control riding on each input) whenever the closed form
+        would break one of them (where it does not, the QP's minimiser is the closed form).
+        """
+        cfg, idx = self.config, ev.index
+        B, e0, d = ev.B[idx], ev.e0[idx], ev.d
+        if self._fused is not None:
+            u_seq, _ = riccati.rollout_compiled(B, d, e0, self.weights, Rinv=self._Rinv)
+        else:
+            u_seq = riccati.solve_reference(B, d, e0, self.weights, self.dist, float(ev.cH[idx])).u
+        off = self.offsets(u_bar)
+        if cfg.relinearise:
+            path = self.joint_path(theta0, u_seq + off)[:-1]
+            _, J = self.model.fk_jacobian(path)
+            B = riccati.input_matrix(path[:, 0], J, cfg.dt)
+            u_seq, _ = riccati.rollout_varying(B, d, e0, self.weights)
+        if cfg.solver == "qp" and not self.feasible(theta0, u_seq + off):
+            from services.planner.constrained import solve_constrained
+
+            u_max = self.model.limits.u_max * (1.0 - 1e-9)  # an active bound plus u_bar stays within the limit
+            csol = solve_constrained(B, d, e0, self.weights, self.dist, float(ev.cH[idx]), u_max=u_max,
+                                     theta_bar=self.model.clip_theta(theta0), limits=self.model.limits, dt=cfg.dt,
+                                     u_offset=off)
+            if csol.status == "optimal":
+                u_seq = csol.u
+        return u_seq
+
     def plan(self, theta0: np.ndarray, base_xy: np.ndarray, r_window: np.ndarray,
              candidates: np.ndarray | None = None, pregenerated=None) -> PlanResult:
         """One planning step.
@@ -289,55 +566,32 @@ class Planner:
         theta0 : (8,) current configuration. base_xy : (2,) base position (inertial frame).
         r_window : (H+1, 6) reference: the observed human pose r(0) followed by the nominal or
         forecast poses r~(1..H) (only differences r~(k) - r~(k+1) enter besides r(0)).
-        candidates : (N, 8) optional explicit candidate set (overrides the generator).
-        pregenerated : this step's :meth:`candidate_set`, already drawn (used instead of calling
-        the generator when the step does pose optimisation).
+        candidates : (N, 8) optional explicit candidate set (overrides the generator; the plan
+        keeps no state). pregenerated : this step's :meth:`candidate_set`, already drawn (used
+        instead of calling the generator when the step does pose optimisation).
         """
-        cfg, meth = self.config, self.method
+        cfg = self.config
         t0 = time.perf_counter()
         theta0 = check_array("theta0", theta0, (NTHETA,))
         base_xy = check_array("base_xy", base_xy, (2,))
         r_window = check_array("r_window", r_window, (cfg.H + 1, NPOSE))
-        do_po = self.wants_candidates()
-        note = ""
-        fallback = False
-        if candidates is not None:
-            cand = check_array("candidates", candidates, (None, NTHETA))
-            if len(cand) == 0:
-                raise DarcValueError("candidates: expected at least one row but found shape (0, 8)")
-            do_po = True
-        elif do_po:
-            cs = pregenerated if pregenerated is not None else self.candidate_set(theta0)
-            cand, note, fallback = cs.theta, cs.note, cs.fallback
-            if cfg.include_current and not cs.fallback:
-                cand = np.vstack([theta0[None], cand])
-        else:
-            cand = theta0[None]
+        cand, do_po, note, fallback, stateful = self._candidate_rows(theta0, candidates, pregenerated)
         t1 = time.perf_counter()
         ev = self.evaluate(cand, theta0, base_xy, r_window)
-        J_star, B, e0, d, cH, idx = ev.J_star, ev.B, ev.e0, ev.d, ev.cH, ev.index
         t2 = time.perf_counter()
-        theta_bar = cand[idx].copy()
-        if self._fused is not None:
-            u_seq, _ = riccati.rollout_compiled(B[idx], d, e0[idx], self.weights, Rinv=self._Rinv)
-        else:
-            u_seq = riccati.solve_reference(B[idx], d, e0[idx], self.weights, self.dist, float(cH[idx])).u
-        if cfg.solver == "qp":
-            from services.planner.constrained import solve_constrained
-
-            csol = solve_constrained(B[idx], d, e0[idx], self.weights, self.dist, float(cH[idx]),
-                                     u_max=self.model.limits.u_max)
-            u_seq = csol.u
-        delta = theta_bar - theta0
-        delta[self.model.limits.continuous] = wrap_angle(delta[self.model.limits.continuous])
-        u_bar = delta / cfg.tau
+        theta_bar = cand[ev.index].copy()
+        u_bar = self.transition(theta0, theta_bar)
+        u_seq = self.tracking(theta0, ev, u_bar)
         u = u_seq[0].copy()
         u[1:] += u_bar
+        if stateful and cfg.carry_over:
+            left = wrapped_delta(theta_bar, theta0, self.model) - cfg.dt * u_bar
+            self.target = theta_bar if np.max(np.abs(left)) > FINISH_TOL else None
         t3 = time.perf_counter()
         self.step += 1
         return PlanResult(
-            u=u, u_seq=u_seq, theta_bar=theta_bar, u_bar=u_bar, candidates=cand, J_star=J_star,
-            index=idx, exceeds_limits=bool(np.any(np.abs(u) > self.model.limits.u_max)),
+            u=u, u_seq=u_seq, theta_bar=theta_bar, u_bar=u_bar, candidates=cand, J_star=ev.J_star,
+            index=ev.index, exceeds_limits=bool(np.any(np.abs(u) > self.model.limits.u_max)),
             pose_optimised=do_po, note=note, fallback=fallback,
             timings={"candidates": t1 - t0, "evaluate": t2 - t1, "control": t3 - t2, "total": t3 - t0},
         )

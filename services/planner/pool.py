@@ -8,6 +8,7 @@ then evaluated by a worker, so a process worker needs no Zenoh session.
 
 from __future__ import annotations
 
+import functools
 import os
 import threading
 import time
@@ -16,25 +17,81 @@ from dataclasses import replace
 
 import numpy as np
 
+from proto.schema import ProtoError
 from services.domain.errors import DarcValueError
-from services.domain.robot import NPOSE, NTHETA, FetchModel
-from services.planner.core import Planner, PlannerConfig, candidate_seed, get_method
+from services.domain.robot import NPOSE, NTHETA, THETA_NAMES, FetchModel, wrap_angle
+from services.planner.core import VARIANT_FIELDS, Planner, PlannerConfig, candidate_seed, get_method
 from services.domain.cost import CostWeights
 from services.domain.human import Disturbance
 
 _local = threading.local()
 
 
+MAX_HORIZON = 64
+"""Default largest H of a plan request (``PlannerServiceConfig.max_horizon``)."""
+HEADING_TOL = 1e-9
+"""|wrap(base[2] - theta0[0])| allowed: both are the heading phi (rad)."""
+
+
+@functools.lru_cache(maxsize=1)
+def _limits():
+    return FetchModel().limits
+
+
+def _check_limits(name: str, theta: np.ndarray) -> None:
+    """ProtoError ``range`` unless every row of ``theta`` (N, 8) keeps its bounded joints within
+    the robot's limits (the heading and the continuous joints have none)."""
+    lim = _limits()
+    b = ~lim.continuous
+    bad = (theta[:, b] < lim.lower[b]) | (theta[:, b] > lim.upper[b])
+    if np.any(bad):
+        row, col = (int(i) for i in np.argwhere(bad)[0])
+        j = int(np.flatnonzero(b)[col])
+        where = f"[{row}, {j}]" if name.endswith("candidates") else f"[{j}]"
+        raise ProtoError("range", f"{name}{where} ({THETA_NAMES[j]}): expected within [{lim.lower[j]:.4f}, "
+                                  f"{lim.upper[j]:.4f}] rad but found {theta[row, j]:.6g}")
+
+
+def check_request(base: PlannerConfig, req: dict, max_horizon: int = MAX_HORIZON) -> None:
+    """The checks of a plan request before any work (ProtoError ``range``): 1 <= H <=
+    ``max_horizon`` (H the request's, else the configured one, also when the reference is the
+    planner's forecast); ``theta0`` and explicit ``candidates`` within the joint limits; and
+    ``base[2]`` equal to ``theta0[0]`` (both are the heading) within :data:`HEADING_TOL` after
+    wrapping."""
+    H = req.get("H", base.H)
+    if not 1 <= H <= max_horizon:
+        raise ProtoError("range", f"plan_request.H: expected 1 <= H <= {max_horizon} (the planner's max_horizon) "
+                                  f"but found {H}")
+    theta0 = req["theta0"]
+    _check_limits("plan_request.theta0", theta0[None])
+    dphi = float(wrap_angle(req["base"][2] - theta0[0]))
+    if abs(dphi) > HEADING_TOL:
+        raise ProtoError("range", f"plan_request.base[2]: expected the heading theta0[0] = {theta0[0]:.9g} rad "
+                                  f"(within {HEADING_TOL:g} after wrapping) but found {req['base'][2]:.9g}")
+    if "candidates" in req:
+        _check_limits("plan_request.candidates", req["candidates"])
+
+
 def planner_config_for(base: PlannerConfig, req: dict) -> PlannerConfig:
+    """The request's planner settings (H, method, variant, kappa, w_theta over ``base``); a
+    value the planner refuses is a ProtoError ``range`` naming it. A variant other than the
+    base's comes with its own definition (:data:`~services.planner.core.VARIANT_FIELDS` as
+    that variant sets them), not the base's overrides."""
     kw = {}
     if "H" in req:
         kw["H"] = req["H"]
     if "method" in req:
         kw["method"] = req["method"]
+    if "variant" in req and req["variant"] != base.variant:
+        kw["variant"] = req["variant"]
+        kw.update({f: None for f in VARIANT_FIELDS})
     for k in ("kappa", "w_theta"):
         if k in req:
             kw[k] = req[k]
-    return replace(base, **kw) if kw else base
+    try:
+        return replace(base, **kw) if kw else base
+    except DarcValueError as exc:
+        raise ProtoError("range", f"plan_request: {exc}") from None
 
 
 _WD_CACHE: dict = {}
@@ -48,7 +105,10 @@ def _weights_dist(cfg: PlannerConfig, req: dict) -> tuple[CostWeights, Disturban
     if hit is None:
         if len(_WD_CACHE) > 256:
             _WD_CACHE.clear()
-        hit = _WD_CACHE[key] = _build_weights_dist(cfg, req)
+        try:
+            hit = _WD_CACHE[key] = _build_weights_dist(cfg, req)
+        except DarcValueError as exc:  # Q, R not PSD / PD, Sigma not PSD, kappa < 0, ...
+            raise ProtoError("range", f"plan_request: {exc}") from None
     return hit
 
 
@@ -95,19 +155,27 @@ def reference_for(cfg: PlannerConfig, req: dict, forecast: dict | None) -> np.nd
     if "reference" in req:
         ref = req["reference"]
         if ref.shape != (cfg.H + 1, NPOSE):
-            raise DarcValueError(f"plan_request.reference: expected shape ({cfg.H + 1}, 6) for H = {cfg.H} but found {ref.shape}")
+            raise ProtoError("shape", f"plan_request.reference: expected shape ({cfg.H + 1}, 6) for H = {cfg.H} but "
+                                      f"found {ref.shape}")
         return ref
     if forecast is None:
-        raise DarcValueError("plan_request.reference: omitted, and the planner has no forecast yet to use instead")
+        raise ProtoError("missing_field", "plan_request.reference: omitted, and the planner has no forecast yet to "
+                                          "use instead")
     from services.planner.control import window_from_forecast
 
     return window_from_forecast(forecast, cfg.H)
 
 
-def plan_reply(base: PlannerConfig, req: dict, forecast: dict | None, generator, submit=None) -> dict:
-    """Full plan_request -> plan_reply fields. ``submit(fn, *args)`` runs the evaluation (a pool)."""
+def plan_reply(base: PlannerConfig, req: dict, forecast: dict | None, generator, submit=None,
+               max_horizon: int = MAX_HORIZON) -> dict:
+    """Full plan_request -> plan_reply fields. ``submit(fn, *args)`` runs the evaluation (a pool).
+    A request the contract refuses raises ProtoError with its reason (:func:`check_request`:
+    ``range``; a reference of the wrong shape: ``shape``; no reference and no forecast:
+    ``missing_field``), before any planning."""
+    check_request(base, req, max_horizon)
     cfg = planner_config_for(base, req)
     window = reference_for(cfg, req, forecast)
+    _weights_dist(cfg, req)  # Q, R, Sigma checked here, in the calling thread
     theta0 = req["theta0"]
     meth = get_method(cfg.method)
     if "candidates" in req:
@@ -148,12 +216,13 @@ class PlanPool:
     set is evaluated by one worker in one batched call (splitting a set over workers measured
     slower: ``darc bench pool``)."""
 
-    def __init__(self, kind: str, size: int, base: PlannerConfig, generator):
+    def __init__(self, kind: str, size: int, base: PlannerConfig, generator, max_horizon: int = MAX_HORIZON):
         if kind not in ("thread", "process"):
             raise DarcValueError(f"pool: expected 'thread' or 'process' but found {kind!r}")
         if size < 1:
             raise DarcValueError(f"workers: expected >= 1 but found {size}")
         self.kind, self.size, self.base, self.generator = kind, size, base, generator
+        self.max_horizon = max_horizon
         self._ex = ProcessPoolExecutor(max_workers=size) if kind == "process" else None
         self._slots = threading.Semaphore(size)
 
@@ -175,9 +244,9 @@ class PlanPool:
         """Thread kind: evaluated in the calling thread, at most ``size`` at a time (the
         queryable runs ``size`` worker threads); process kind: in a worker process."""
         if self._ex is not None:
-            return plan_reply(self.base, req, forecast, self.generator, self._ex.submit)
+            return plan_reply(self.base, req, forecast, self.generator, self._ex.submit, self.max_horizon)
         with self._slots:
-            return plan_reply(self.base, req, forecast, self.generator)
+            return plan_reply(self.base, req, forecast, self.generator, max_horizon=self.max_horizon)
 
     def close(self) -> None:
         if self._ex is not None:

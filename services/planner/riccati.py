@@ -154,6 +154,38 @@ def solve_reference(
     return RiccatiSolution(P, q, c, J_star, u, e)
 
 
+def rollout_varying(B: np.ndarray, d: np.ndarray, e0: np.ndarray, weights: CostWeights) -> tuple[np.ndarray, np.ndarray]:
+    """u*(0:H-1) and the expected error path with one input matrix per step.
+
+    B : (H, 6, 9) ``B(k)`` (linearised along the predicted joint path), d : (H, 6), e0 : (6,)
+    -> (u (H, 9), e (H+1, 6)). The recursion (8a), (8b) and law (9) with ``B(k)`` in step k;
+    with every ``B(k)`` equal it is :func:`solve_reference` ``.u`` and ``.e`` (P, q do not
+    depend on Sigma, so the disturbance is not needed).
+    """
+    d = check_array("d", d, (None, NPOSE))
+    H = check_horizon(d.shape[0])
+    B = check_array("B", B, (H, NPOSE, NU))
+    e0 = check_array("e0", e0, (NPOSE,))
+    Q, R = weights.Q, weights.R
+    P = np.empty((H + 1, NPOSE, NPOSE))
+    q = np.empty((H + 1, NPOSE))
+    P[H], q[H] = Q, 0.0
+    for k in range(H - 1, -1, -1):
+        Pn, qn, Bk = P[k + 1], q[k + 1], B[k]
+        W = Bk @ np.linalg.solve(R + Bk.T @ Pn @ Bk, Bk.T)
+        v = Pn @ d[k] + qn
+        P[k] = Q + Pn - Pn @ W @ Pn
+        P[k] = 0.5 * (P[k] + P[k].T)
+        q[k] = v - Pn @ W @ v
+    u = np.empty((H, NU))
+    e = np.empty((H + 1, NPOSE))
+    e[0] = e0
+    for k in range(H):
+        u[k] = control_law(B[k], P[k + 1], q[k + 1], e[k], d[k], R)
+        e[k + 1] = e[k] + B[k] @ u[k] + d[k]
+    return u, e
+
+
 def control_law(B, P_next, q_next, e, d, R) -> np.ndarray:
     """u*(k) per eq. (9): B (6, 9), P_next (6, 6), q_next (6,), e, d (6,), R (9, 9) -> (9,)."""
     M = R + B.T @ P_next @ B
@@ -174,19 +206,25 @@ def _check_batch(B, e0, cH):
 
 
 def evaluate_numpy(B, d, e0, weights: CostWeights, dist: Disturbance, cH=0.0) -> np.ndarray:
-    """J* for every candidate with batched numpy. B : (N, 6, 9), e0 : (N, 6) or (6,),
-    cH : (N,) or scalar -> J* : (N,)."""
-    B, e0, cH = _check_batch(B, e0, cH)
+    """J* for every candidate with batched numpy. B : (N, 6, 9), or (N, H, 6, 9) for one
+    ``B(k)`` per step; e0 : (N, 6) or (6,), cH : (N,) or scalar -> J* : (N,)."""
     d = check_array("d", d, (None, NPOSE))
     H = check_horizon(d.shape[0])
+    Bv = np.asarray(B, dtype=float)
+    if Bv.ndim == 4:
+        Bv = check_array("B", Bv, (None, H, NPOSE, NU))
+        _, e0, cH = _check_batch(Bv[:, 0], e0, cH)
+    else:
+        Bv, e0, cH = _check_batch(Bv, e0, cH)
     Q, R = weights.Q, weights.R
     DSD = dist.D @ dist.Sigma @ dist.D.T
-    N = B.shape[0]
-    Bt = B.transpose(0, 2, 1)
+    N = Bv.shape[0]
     P = np.broadcast_to(Q, (N, NPOSE, NPOSE)).copy()
     q = np.zeros((N, NPOSE))
     c = cH.copy()
     for k in range(H - 1, -1, -1):
+        B = Bv[:, k] if Bv.ndim == 4 else Bv
+        Bt = B.transpose(0, 2, 1)
         M = R + Bt @ P @ B
         W = B @ np.linalg.solve(M, Bt)
         v = P @ d[k] + q

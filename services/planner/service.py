@@ -35,7 +35,8 @@ from services.runtime.transport import TransportConfig, add_transport_args, tran
 from services.domain.candidates import CandidateSet
 from services.planner.control import ControlStep, SourceHealth
 from services.planner.core import Planner, PlannerConfig
-from services.planner.pool import PlanPool, warm_plan
+from services.planner.pool import MAX_HORIZON, PlanPool, warm_plan
+from services.domain.steps import STEP_WINDOW
 from services.planner.prefetch import CandidatePrefetch
 
 log = logging.getLogger(__name__)
@@ -49,11 +50,15 @@ class PlannerServiceConfig:
     plan queryable's worker pool ('thread' or 'process', size) — see ``darc bench pool``.
     publish_candidates : put the candidate set and its J* in every command (for viewers).
     speculate : draw step k+1's candidates right after step k's command, for the configuration
-    the plant reaches if it follows it (used only on an exact match; see planner/prefetch.py)."""
+    the plant reaches if it follows it (used only on an exact match; see planner/prefetch.py).
+    max_horizon : largest H a plan request may ask for (checked before any work). step_window :
+    W, the steps around the current episode step in which states, forecasts and human poses
+    are taken (services/domain/steps.py; proto/README.md, Step windows)."""
 
     robot: str = "fetch"
     seed: int = 0
     method: str = PlannerConfig.method
+    variant: str = PlannerConfig.variant
     H: int = PlannerConfig.H
     q_weight: float = PlannerConfig.q_weight
     r_weight: float = PlannerConfig.r_weight
@@ -65,18 +70,26 @@ class PlannerServiceConfig:
     sigma_is_std: bool = PlannerConfig.sigma_is_std
     dt: float = PlannerConfig.dt
     evaluator: str = PlannerConfig.evaluator
-    solver: str = PlannerConfig.solver
+    solver: str | None = PlannerConfig.solver
     include_current: bool = PlannerConfig.include_current
     drift: str = PlannerConfig.drift
-    sampler_timeout: float = 2.0
-    forecast_timeout: float = 2.0
+    sampler_timeout: float = PlannerConfig.dt / 2
+    forecast_timeout: float = PlannerConfig.dt / 2
     pool: str = "thread"
     workers: int = 1
     publish_candidates: bool = False
     speculate: bool = True
+    max_horizon: int = MAX_HORIZON
+    step_window: int = STEP_WINDOW
 
     def __post_init__(self):
         self.planner()  # validates method, H, dt, eta, ... with the planner's own messages
+        for name in ("max_horizon", "step_window"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name}: expected an integer >= 1 but found {v!r}")
+        if self.H > self.max_horizon:
+            raise ValueError(f"H: expected at most max_horizon = {self.max_horizon} but found {self.H}")
         for name in ("sampler_timeout", "forecast_timeout"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0 < v < float("inf")):
@@ -87,8 +100,7 @@ class PlannerServiceConfig:
     def planner(self) -> PlannerConfig:
         names = {f.name for f in fields(PlannerConfig)}
         kw = {f.name: getattr(self, f.name) for f in fields(self) if f.name in names}
-        kw["tau"] = self.dt
-        return PlannerConfig(**kw)
+        return PlannerConfig(**kw)  # tau, and solver when None, as the variant says (paper: tau = dt)
 
 
 class RemoteGenerator:
@@ -151,10 +163,10 @@ def serve(cfg: PlannerServiceConfig, transport: TransportConfig, ready: threadin
         prefetch = CandidatePrefetch(planner, model, cfg.dt, speculate=cfg.speculate)
         core = ControlStep(planner, prefetch, health=health, forecast_timeout=cfg.forecast_timeout,
                            publish_candidates=cfg.publish_candidates, predictor_alive=svc.watch_alive("predictor"),
-                           stopping=lambda: svc.stopping)
+                           stopping=lambda: svc.stopping, window=cfg.step_window)
         svc.status = core.status
         put_cmd = TimedPut(svc.publisher(keys.command(cfg.robot), "command"))
-        pool = PlanPool(cfg.pool, cfg.workers, pc, generator=gen)
+        pool = PlanPool(cfg.pool, cfg.workers, pc, generator=gen, max_horizon=cfg.max_horizon)
 
         def on_state(msg: dict) -> None:
             res = core.step(msg, publish=put_cmd)
@@ -180,16 +192,19 @@ def serve(cfg: PlannerServiceConfig, transport: TransportConfig, ready: threadin
 
 def add_args(p: argparse.ArgumentParser) -> None:
     """The planner's flags (config fields default to SUPPRESS: only typed flags override the file)."""
-    from services.planner.core import METHODS
+    from services.planner.core import METHODS, VARIANTS
 
     add_service_args(p, "planner")
     p.add_argument("--robot", help="robot key prefix (default fetch)")
     p.add_argument("--seed", type=int, help="episode seed of the candidate draws (default 0)")
     p.add_argument("--method", choices=tuple(METHODS), help="Table 3 method (default PO-HU)")
+    p.add_argument("--variant", choices=tuple(VARIANTS),
+                   help="darc (default: pose changes priced and spread, limits seen) or paper (Algorithm 1 as printed)")
     p.add_argument("--horizon", "-H", dest="H", type=int, help="planning horizon H (default 8)")
     p.add_argument("--q", dest="q_weight", type=float, help="tracking weight: Q = q I6 (default 1500)")
     p.add_argument("--eta", type=float, help="disturbance strength of the human model (default 0.3)")
-    p.add_argument("--solver", choices=("closed_form", "qp"), help="closed_form (eq. (9), default) or qp (CasADi, limits)")
+    p.add_argument("--solver", choices=("closed_form", "qp"),
+                   help="closed_form (eq. (9)) or qp (CasADi, velocity and joint limits); default: the variant's")
     p.add_argument("--pool", choices=("thread", "process"), help="worker pool of the plan queryable (default thread)")
     p.add_argument("--workers", type=int, help="plan queryable workers (default 1)")
     p.add_argument("--drift", choices=("add", "mean"), help="DESIGN decision 6 ('mean' with the LSTM; default add)")

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import time
 from collections import deque
 from dataclasses import dataclass
 
@@ -22,7 +23,9 @@ from services.domain.robot import FetchModel
 from services.runtime.service import Service
 from services.runtime.transport import TransportConfig, add_transport_args, transport_from_args
 from services.domain import cost, human
+from services.domain.errors import Rejected
 from services.domain.human import Disturbance
+from services.domain.steps import STEP_WINDOW, EpisodeClock
 from services.predictor.forecast import BACKENDS, make_predictor
 from services.domain.scenario import SCENARIOS, initial_ee, scenario_human
 
@@ -33,7 +36,9 @@ log = logging.getLogger(__name__)
 class PredictorConfig:
     """robot : key prefix. backend : lstm, nominal, constant_velocity or hold. scenario, steps,
     alpha, dt : the known path for ``nominal`` (the same as the simulator's). horizon : poses
-    per forecast for ``nominal`` (the LSTM always gives 6). history : poses kept."""
+    per forecast for ``nominal`` (the LSTM always gives 6). history : poses kept. step_window :
+    W, human poses more than W steps ahead of the last one, or older than it, are rejected
+    (``future``, ``stale``) unless a new episode starts (services/domain/steps.py)."""
 
     robot: str = "fetch"
     backend: str = "nominal"
@@ -43,13 +48,14 @@ class PredictorConfig:
     dt: float = cost.DT
     horizon: int = 24
     history: int = 32
+    step_window: int = STEP_WINDOW
 
     def __post_init__(self):
         if self.backend not in BACKENDS:
             raise ValueError(f"backend: expected one of {list(BACKENDS)} but found {self.backend!r}")
         if self.scenario not in SCENARIOS:
             raise ValueError(f"scenario: expected one of {list(SCENARIOS)} but found {self.scenario!r}")
-        for name in ("steps", "horizon", "history"):
+        for name in ("steps", "horizon", "history", "step_window"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"{name}: expected an integer >= 1 but found {v!r}")
@@ -66,16 +72,27 @@ def build_predictor(cfg: PredictorConfig):
 def serve(cfg: PredictorConfig, transport: TransportConfig) -> None:
     predictor = build_predictor(cfg)
     hist: deque = deque(maxlen=cfg.history)
+    episode = EpisodeClock(cfg.dt, cfg.step_window)
     with Service("predictor", cfg.robot, transport) as svc:
         put = svc.publisher(keys.forecast(cfg.robot), "forecast")
 
+        last: list[dict] = []  # the last forecast published, for a resent step
+
         def on_human(msg: dict) -> None:
-            if hist and msg["step"] <= hist[-1][0]:
+            k = msg["step"]
+            if episode.admit("human pose", k, msg["t"], time.monotonic()):  # Rejected outside the window
                 hist.clear()  # a new episode (or a restart of the simulator)
-            hist.append((msg["step"], msg["pose"]))
+            elif hist and k == hist[-1][0]:
+                if last and np.array_equal(msg["pose"], hist[-1][1]):  # the simulator resent the step (lockstep):
+                    put(last[0])  # the forecast may have been lost before a subscriber was in place
+                    return
+                raise Rejected("stale", f"human pose {k}: expected a step after {k} (the last one forecast) but "
+                                        "found it again with another pose")
+            hist.append((k, msg["pose"]))
             fc = predictor.forecast(np.array([p for _, p in hist]), msg["step"])
-            put({"step": msg["step"], "t": msg["t"], "observed": msg["pose"], "poses": fc.poses,
-                 "source": fc.source.split()[0], "warm": bool(fc.warm)})
+            last[:] = [{"step": msg["step"], "t": msg["t"], "observed": msg["pose"], "poses": fc.poses,
+                        "source": fc.source.split()[0], "warm": bool(fc.warm)}]
+            put(last[0])
 
         svc.subscribe(keys.human(cfg.robot), "human_pose", on_human, inline=True)  # fast: no thread hop
         svc.run()

@@ -14,6 +14,7 @@ import time
 
 import torch
 
+from services.runtime.config import spelled_out
 from services.predictor.lstm import HIDDEN, make_windows, save_model, train
 from services.predictor.paths import DESIGN_WAYPOINTS, ETA_RANGE, HOLDOUT_MARGIN, training_paths
 
@@ -30,13 +31,6 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true")
 
 
-def retrain_command(args: argparse.Namespace) -> str:
-    """The command that reproduces this training run, every flag spelled out (for the card)."""
-    flags = [f"--{k.replace('_', '-')} {v}" for k, v in sorted(vars(args).items())
-             if v is not None and not isinstance(v, bool) and not callable(v) and k not in ("command", "model", "verbose")]
-    return "darc train lstm " + " ".join(flags)
-
-
 def train_main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(prog="darc train lstm", description=__doc__)
     add_args(ap)
@@ -44,7 +38,7 @@ def train_main(argv: list[str] | None = None) -> dict:
 
 
 def run(args: argparse.Namespace) -> dict:
-    cmd = retrain_command(args)
+    cmd = spelled_out("darc train lstm", args)
     torch.set_num_threads(1)
     t0 = time.time()
     paths, etas = training_paths(args.paths, args.seed)

@@ -2,9 +2,11 @@
 secure profile (``deploy/secure/``): TLS with mutual authentication, and Zenoh access control
 keyed on the certificates' common names.
 
-Identities (common names): simulator, predictor, sampler, planner, bridge, worker, client
-(a generic tool: may query, may not command the robot). Files: ``ca.pem`` (+ ``ca.key``), and
-``<name>.pem`` / ``<name>.key`` for each identity, all under ``--out``.
+Identities (common names): one per service (simulator, predictor, sampler, planner, bridge, viz),
+worker, and client (a generic tool: may read and query, may not serve, publish or declare a
+service's liveliness token; ``deploy/secure/acl.json5``). The viz has its own identity although it
+only reads: it serves its own health and declares ``alive/viz``, which ``client`` may not. Files:
+``ca.pem`` (+ ``ca.key``), and ``<name>.pem`` / ``<name>.key`` for each identity, all under ``--out``.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-IDENTITIES = ("simulator", "predictor", "sampler", "planner", "bridge", "worker", "client")
+IDENTITIES = ("simulator", "predictor", "sampler", "planner", "bridge", "viz", "worker", "client")
 
 
 def _key():

@@ -129,3 +129,11 @@ def setup_logging(service: str, verbose: bool) -> None:
 def service_parser(prog: str, description: str) -> argparse.ArgumentParser:
     """A parser whose config flags default to SUPPRESS (absent unless typed)."""
     return argparse.ArgumentParser(prog=prog, description=description, argument_default=argparse.SUPPRESS)
+
+
+def spelled_out(prog: str, args: argparse.Namespace, skip=("command", "target", "verbose")) -> str:
+    """``prog`` followed by every valued flag of ``args`` (booleans and callables left out): the
+    command that reproduces a run, for a model card or a report."""
+    flags = [f"--{k.replace('_', '-')} {v}" for k, v in sorted(vars(args).items())
+             if v is not None and not isinstance(v, bool) and not callable(v) and k not in skip and not k.startswith("_")]
+    return " ".join([prog, *flags])

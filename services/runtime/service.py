@@ -10,8 +10,16 @@ A service's logic lives in its core modules (no Zenoh); its service module wires
         svc.run()                                    # until SIGINT/SIGTERM or svc.stop()
 
 Handlers receive validated messages (dicts with numpy arrays). A malformed message is
-rejected and counted by reason; a handler that raises is counted as ``handler`` and logged;
-a service never dies on a message. Queryables answer errors with an ``error`` message.
+rejected and counted by reason; a handler that rejects a valid message raises
+:class:`~services.domain.errors.Rejected` (or ``ProtoError``) with its reason (``stale``,
+``future``, ``range``, ...); any other exception is counted as ``handler`` and logged; a
+service never dies on a message. Queryables answer errors with an ``error`` message.
+
+Memory: a payload longer than the contract's limit (``proto.codec.MAX_BYTES``) is rejected
+(``too_large``) before it is copied or queued; every queue is bounded in count and in bytes
+(``max_bytes``); past either bound a sample is dropped, or a query answered at once, as
+``overflow``. The transport drops larger messages before Python sees them
+(``services.runtime.transport.MAX_MESSAGE_SIZE``).
 """
 
 from __future__ import annotations
@@ -28,6 +36,7 @@ import zenoh
 
 from proto import codec, keys
 from proto.schema import SCHEMA_VERSION, ProtoError
+from services.domain.errors import Rejected
 from services.runtime.transport import TransportConfig
 
 VERSION = "0.1.0"
@@ -47,8 +56,39 @@ def _reply_codec(query: zenoh.Query):
     return (ENC_JSON, codec.encode_json) if _is_json(query.encoding) else (ENC_MSGPACK, codec.encode)
 
 
+SUB_BYTES = 8 * codec.MAX_BYTES
+"""Default bytes a subscription may hold waiting for its worker (queue, or replaced samples)."""
+QUERY_BYTES = 16 * codec.MAX_BYTES
+"""Default bytes of query payloads a queryable may hold waiting for its workers."""
+
+
 class QueryFailed(RuntimeError):
     """A query got no reply in time, or an error reply."""
+
+
+class _Budget:
+    """Bytes held by one queue against a limit (thread-safe)."""
+
+    def __init__(self, limit: int):
+        self.limit, self.used = limit, 0
+        self._lock = threading.Lock()
+
+    def take(self, n: int) -> bool:
+        """Reserve ``n`` bytes; False (nothing reserved) if that would pass the limit."""
+        with self._lock:
+            if self.used + n > self.limit:
+                return False
+            self.used += n
+            return True
+
+    def give(self, n: int) -> None:
+        with self._lock:
+            self.used -= n
+
+
+def _size(payload) -> int:
+    """Length of a Zenoh payload (ZBytes or None) without copying it."""
+    return 0 if payload is None else len(payload)
 
 
 class Service:
@@ -67,6 +107,8 @@ class Service:
         self.status: Callable[[], str] | None = None
         """Set by a service whose pure core tracks its own state: returns the degraded reason
         ("" when ok); health reads it instead of ``degraded_reason``."""
+        self.counters: Callable[[], dict] | None = None
+        """Set by a service with counters of its own (the simulator's contacts); health carries them."""
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -99,19 +141,21 @@ class Service:
 
     def health(self) -> dict:
         reason = self.status() if self.status is not None else self.degraded_reason
+        extra = {"counters": dict(self.counters())} if self.counters is not None else {}
         with self._lock:
             return {
                 "v": SCHEMA_VERSION, "kind": "health", "service": self.name, "version": self.version,
                 "uptime_s": time.monotonic() - self.t0, "msgs_in": self.msgs_in, "msgs_out": self.msgs_out,
                 "rejected": sum(self.rejected.values()),
                 "rejected_by_reason": {k: float(v) for k, v in self.rejected.items()},
-                "last_error": self.last_error, "state": "degraded" if reason else "ok",
+                "last_error": self.last_error, "state": "degraded" if reason else "ok", **extra,
             }
 
     def _on_health(self, query: zenoh.Query) -> None:
         try:
             enc, encode = _reply_codec(query)
-            query.reply(query.key_expr, encode(self.health(), "health"), encoding=enc)
+            # on its own key, not the query's: a wildcard query gets one reply per service
+            query.reply(keys.health(self.robot, self.name), encode(self.health(), "health"), encoding=enc)
         except Exception as exc:  # never let a health query take the service down
             log.exception("health reply failed: %s", exc)
 
@@ -128,7 +172,7 @@ class Service:
         return put
 
     def subscribe(self, key: str, kind: str, handler: Callable[[dict], None], inline: bool = False,
-                  maxsize: int = 256, latest_only: bool = False) -> None:
+                  maxsize: int = 256, latest_only: bool = False, max_bytes: int = SUB_BYTES) -> None:
         """Decode and validate every sample on ``key`` as ``kind`` and call ``handler(msg)``.
 
         By default samples go through a bounded queue to a worker thread (handlers may block,
@@ -137,10 +181,13 @@ class Service:
         inputs, where a stale state is worth nothing once a newer one is in). The worker handles
         the newest valid one and then checks the older ones: each is counted as ``superseded`` if
         valid, under its own reason if not. Zenoh's thread only swaps the waiting sample.
+        Waiting samples (the queue, or the replaced ones) hold at most ``maxsize`` samples and
+        ``max_bytes`` bytes; a payload over ``proto.codec.MAX_BYTES`` is never copied.
         """
         q: queue.Queue = queue.Queue(maxsize=1 if latest_only else maxsize)
         put_lock = threading.Lock()
         replaced: deque = deque()  # latest_only: samples replaced before the worker took them
+        budget = _Budget(max_bytes)  # bytes of the queue (latest_only: of the replaced samples)
 
         def decode(payload: bytes, t_recv: float | None) -> dict | None:
             try:
@@ -161,31 +208,46 @@ class Service:
                 return
             try:
                 handler(msg)
+            except (Rejected, ProtoError) as exc:
+                self.reject(exc.reason, f"{key}: {exc}")
             except Exception as exc:
                 self.reject("handler", f"{key}: {type(exc).__name__}: {exc}")
                 log.debug("handler failure", exc_info=True)
 
         def on_sample(sample: zenoh.Sample) -> None:
+            n = _size(sample.payload)
+            if n > codec.MAX_BYTES:  # before any copy
+                self.reject("too_large", f"{key}: payload: expected at most {codec.MAX_BYTES} bytes but found {n}")
+                return
             payload = sample.payload.to_bytes()
             if inline:
                 handle(decode(payload, None))
-                return
-            if latest_only:  # O(1) here: Zenoh's thread only swaps the waiting sample
-                with put_lock:
-                    try:
-                        old = q.get_nowait()
-                        if len(replaced) < maxsize:
-                            replaced.append(old)
-                        else:
-                            self.reject("overflow", f"{key}: {maxsize} replaced samples not yet checked, one dropped")
-                    except queue.Empty:
-                        pass
+            elif latest_only:
+                swap((payload, time.monotonic()))
+            elif not budget.take(n):
+                self.reject("overflow", f"{key}: {budget.used} of {max_bytes} bytes waiting, sample dropped")
+            else:
+                try:
                     q.put_nowait((payload, time.monotonic()))
-                return
-            try:
-                q.put_nowait((payload, time.monotonic()))
-            except queue.Full:
-                self.reject("overflow", f"{key}: queue of {maxsize} full, sample dropped")
+                except queue.Full:
+                    budget.give(n)
+                    self.reject("overflow", f"{key}: queue of {maxsize} full, sample dropped")
+
+        def swap(item: tuple[bytes, float]) -> None:
+            """latest_only, O(1): ``item`` becomes the waiting sample; the one it replaces joins
+            the replaced ones while they hold fewer than ``maxsize`` samples and ``max_bytes``."""
+            with put_lock:
+                try:
+                    old = q.get_nowait()
+                except queue.Empty:
+                    old = None
+                if old is not None:
+                    if len(replaced) < maxsize and budget.take(len(old[0])):
+                        replaced.append(old)
+                    else:
+                        self.reject("overflow", f"{key}: {len(replaced)} replaced samples ({budget.used} bytes) not yet "
+                                                f"checked (at most {maxsize}, {max_bytes} bytes), one dropped")
+                q.put_nowait(item)
 
         def worker() -> None:
             while not self._stop.is_set():
@@ -194,11 +256,13 @@ class Service:
                 except queue.Empty:
                     continue
                 if not latest_only:
+                    budget.give(len(item[0]))
                     handle(decode(*item))
                     continue
                 with put_lock:
                     pending = [*replaced, item]  # oldest first
                     replaced.clear()
+                    budget.give(sum(len(p) for p, _ in pending[:-1]))
                 msg = None
                 while pending and msg is None:  # the newest valid one
                     msg = decode(*pending.pop())
@@ -212,12 +276,14 @@ class Service:
         self._decls.append(self.session.declare_subscriber(key, on_sample))
 
     def queryable(self, key: str, kind: str, handler: Callable[[dict], tuple[str, dict]],
-                  workers: int = 1, maxsize: int = 1024) -> None:
+                  workers: int = 1, maxsize: int = 1024, max_bytes: int = QUERY_BYTES) -> None:
         """Answer queries on ``key``: decode the payload as ``kind`` (msgpack, or JSON when the
         query's encoding says so), call ``handler(msg) -> (reply_kind, reply_fields)`` and reply
         in the same encoding. Any defect gets an ``error`` reply, counted by reason; so does a
-        query that finds ``maxsize`` queries already waiting (reason ``overflow``)."""
+        payload over ``proto.codec.MAX_BYTES`` (``too_large``, before it is queued) and a query
+        that finds ``maxsize`` queries or ``max_bytes`` of payload already waiting (``overflow``)."""
         q: queue.Queue = queue.Queue(maxsize=maxsize)
+        budget = _Budget(max_bytes)
 
         def answer(query: zenoh.Query) -> None:
             as_json = _is_json(query.encoding)
@@ -231,7 +297,7 @@ class Service:
                 rkind, fields = handler(msg)
                 query.reply(query.key_expr, encode({"v": SCHEMA_VERSION, "kind": rkind, **fields}, rkind), encoding=enc)
                 self.count_out()
-            except ProtoError as exc:
+            except (ProtoError, Rejected) as exc:
                 self.reject(exc.reason, f"{key}: {exc}")
                 self._reply_err(query, encode, enc, str(exc), exc.reason, rid)
             except Exception as exc:
@@ -242,21 +308,32 @@ class Service:
                 query.drop()
 
         def on_query(query: zenoh.Query) -> None:
-            try:
-                q.put_nowait(query)
-            except queue.Full:
-                msg = f"{key}: query queue of {q.maxsize} full, query not served (retry later)"
-                self.reject("overflow", msg)
-                enc, encode = _reply_codec(query)
-                self._reply_err(query, encode, enc, msg, "overflow", None)
-                query.drop()
+            n = _size(query.payload)
+            if n > codec.MAX_BYTES:
+                refuse(query, "too_large", f"{key}: payload: expected at most {codec.MAX_BYTES} bytes but found {n}")
+            elif not budget.take(n):
+                refuse(query, "overflow", f"{key}: {budget.used} of {max_bytes} bytes of queries waiting, query not "
+                                          "served (retry later)")
+            else:
+                try:
+                    q.put_nowait((query, n))
+                except queue.Full:
+                    budget.give(n)
+                    refuse(query, "overflow", f"{key}: query queue of {q.maxsize} full, query not served (retry later)")
+
+        def refuse(query: zenoh.Query, reason: str, msg: str) -> None:
+            self.reject(reason, msg)
+            enc, encode = _reply_codec(query)
+            self._reply_err(query, encode, enc, msg, reason, None)
+            query.drop()
 
         def worker() -> None:
             while not self._stop.is_set():
                 try:
-                    query = q.get(timeout=0.1)
+                    query, n = q.get(timeout=0.1)
                 except queue.Empty:
                     continue
+                budget.give(n)
                 answer(query)
 
         for i in range(workers):

@@ -2,7 +2,9 @@
 
 Embedded default: every service is a Zenoh *peer* that listens on its own TCP loopback
 endpoint and connects to the others' explicitly; multicast scouting is off, so nothing leaves
-127.0.0.1 and no router is needed. Multi-host deployments pass a Zenoh JSON5 config file
+127.0.0.1 and no router is needed. A session listens only on the endpoints it is given: a tool
+session (``services.client``) connects and listens nowhere. Every link drops messages over
+:data:`MAX_MESSAGE_SIZE` before Python sees them. Multi-host deployments pass a Zenoh JSON5 config file
 (``deploy/zenoh/*.json5``: router, client, peer) with ``--zenoh-config``.
 """
 
@@ -15,10 +17,21 @@ from pathlib import Path
 
 import zenoh
 
+from proto.codec import MAX_BYTES
+
 #: Loopback ports of the embedded default, one per service.
 DEFAULT_PORTS = {"simulator": 7451, "predictor": 7452, "sampler": 7453, "planner": 7454, "bridge": 7455, "viz": 7456,
                  "client": 0}
 
+
+MAX_MESSAGE_SIZE = 2 * MAX_BYTES
+"""Largest message a link reassembles (Zenoh ``transport/link/rx/max_message_size``, 1 GiB by
+default; larger fragmented messages are dropped on arrival and the link stays up): twice the
+contract's payload limit (``proto.codec.MAX_BYTES``, 1 MiB), so any payload the contract allows
+passes with its key and headers, and a 20 MB flood never reaches Python."""
+
+CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}
+"""Zenoh ``connect/retry`` of a session that listens nowhere (a tool session)."""
 
 ACL_FILE = Path(__file__).resolve().parents[2] / "deploy" / "secure" / "acl.json5"
 """Access control of the secure profile."""
@@ -80,12 +93,18 @@ class TransportConfig:
             conf.insert_json5("access_control", ACL_FILE.read_text())
         if not self.zenoh_config or self.mode != "peer":
             conf.insert_json5("mode", json.dumps(self.mode))
-        if self.listen:
+        if self.listen or not self.zenoh_config:  # listen only where told: no listen, no open port
             conf.insert_json5("listen/endpoints", json.dumps(self._endpoints(self.listen)))
         if self.connect:
             conf.insert_json5("connect/endpoints", json.dumps(self._endpoints(self.connect)))
         if not self.zenoh_config:
             conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast))
+        if self.connect and not self.listen and not self.zenoh_config:
+            # nobody can connect back to a session that listens nowhere: it retries its own
+            # connections often (Zenoh's default backs off to 4 s), so it joins a late service soon
+            conf.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
+        rx = json.loads(conf.get_json("transport/link/rx/max_message_size"))
+        conf.insert_json5("transport/link/rx/max_message_size", json.dumps(min(int(rx), MAX_MESSAGE_SIZE)))
         for k, v in self.extra.items():
             conf.insert_json5(k, json.dumps(v))
         return conf

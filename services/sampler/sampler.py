@@ -74,6 +74,11 @@ def _reach(m: FetchModel) -> tuple[np.ndarray, float]:
     return centre, reach
 
 
+LIMIT_TOLERANCE = 0.02
+"""rad: a theta0 this far past a joint limit is a measured state (the physics plant's sag under
+gravity, encoder noise), drawn around the limit; further out it is an error."""
+
+
 class CVAESampler:
     """Candidate set from the trained CVAE.
 
@@ -129,13 +134,15 @@ class CVAESampler:
             raise DarcValueError(f"K: expected an integer >= 1 but found {K!r}")
         if self.n_samples < K:
             raise DarcValueError(f"n_samples: expected >= K = {K} but found {self.n_samples}")
-        if not self.model.within_limits(theta0)[0]:
-            lim = self.model.limits
-            b = ~lim.continuous
-            bad = np.where(b & ((theta0 < lim.lower) | (theta0 > lim.upper)))[0]
+        lim = self.model.limits
+        b = ~lim.continuous
+        bad = np.where(b & ((theta0 < lim.lower - LIMIT_TOLERANCE) | (theta0 > lim.upper + LIMIT_TOLERANCE)))[0]
+        if len(bad):
             i = int(bad[0])
-            raise DarcValueError(
-                f"theta0: expected joint {i} within [{lim.lower[i]:.4g}, {lim.upper[i]:.4g}] but found {theta0[i]:.6g}")
+            raise DarcValueError(f"theta0: expected joint {i} within [{lim.lower[i]:.4g}, {lim.upper[i]:.4g}] "
+                                 f"(+- {LIMIT_TOLERANCE} rad) but found {theta0[i]:.6g}")
+        theta0 = theta0.copy()  # a measured state a hair past a limit (sag, encoder) is drawn around the limit
+        theta0[b] = np.clip(theta0[b], lim.lower[b], lim.upper[b])
         return theta0, int(K)
 
     def _check_pose(self, s: np.ndarray, phi: float) -> None:

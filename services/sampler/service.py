@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from proto import keys
+from proto.schema import MAX_ROWS, ProtoError
 from services.runtime.config import add_service_args, config_from_args, service_parser, setup_logging
 from services.domain.robot import FetchModel
 from services.runtime.service import Service
@@ -47,7 +48,10 @@ def serve(cfg: SamplerConfig, transport: TransportConfig) -> None:
 
         def on_request(msg: dict):
             t0 = time.perf_counter()
-            cs = gen.generate(msg["theta0"], msg.get("k", cfg.k), msg.get("seed"))
+            k = msg.get("k", cfg.k)
+            if not 1 <= k <= MAX_ROWS:  # before any work: a reply holds at most MAX_ROWS candidates
+                raise ProtoError("range", f"candidate_request.k: expected 1 <= k <= {MAX_ROWS} but found {k}")
+            cs = gen.generate(msg["theta0"], k, msg.get("seed"))
             out = {"id": msg["id"], "theta": cs.theta, "pose_error": cs.pose_error, "fallback": bool(cs.fallback),
                    "note": cs.note[:4000], "timings": {"generate": (time.perf_counter() - t0) * 1e3}}
             return "candidate_reply", out

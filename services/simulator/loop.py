@@ -16,6 +16,11 @@ and, from any thread, ``loop.receive(cmd)`` for every command that arrives. Cloc
   otherwise zero velocity (deadman); a step whose own answer had not arrived by its tick is
   counted missed, whatever was applied.
 
+A command is acted on only if it answers a state already published, at most ``window``
+steps back, and its time is not after the newest state's (:meth:`EpisodeLoop.check`); any other
+raises :class:`~services.domain.errors.Rejected` (``future``, ``stale``), which the service
+counts, and changes nothing.
+
 Time comes from ``now`` (default ``time.monotonic``), so a test drives the loop with exact
 times and no sleeping.
 """
@@ -29,8 +34,9 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
-from services.domain.errors import DarcValueError
+from services.domain.errors import DarcValueError, Rejected
 from services.domain.robot import NU
+from services.domain.steps import STEP_WINDOW
 from services.simulator.episode import Simulation
 from services.simulator.plant import RobotState
 
@@ -62,13 +68,18 @@ class EpisodeLoop:
     period : realtime tick (s); the deadman fires after ``DEADMAN_PERIODS * period``.
     cmd_timeout : lockstep wait for the command answering a step (s).
     now : monotonic clock (s) for arrival and publish times.
+    window : W, steps: a command is acted on only if it answers one of the last W + 1 published
+        states and its time is not after the newest one's (:meth:`check`).
 
     A command is a dict as decoded by ``proto`` (kind ``command``): ``step``, ``u`` (9,),
     ``theta_bar`` (8,), ``method``, optional ``degraded``, ...
     """
 
     def __init__(self, sim: Simulation, clock: str = "lockstep", period: float = 0.1, cmd_timeout: float = 10.0,
-                 now: Callable[[], float] = time.monotonic):
+                 now: Callable[[], float] = time.monotonic, window: int = STEP_WINDOW):
+        if isinstance(window, bool) or not isinstance(window, int) or window < 0:
+            raise DarcValueError(f"window: expected an integer number of steps >= 0 but found {window!r}")
+        self.window = window
         if clock not in CLOCKS:
             raise DarcValueError(f"clock: expected one of {list(CLOCKS)} but found {clock!r}")
         if not period > 0:
@@ -91,13 +102,29 @@ class EpisodeLoop:
 
     # ------------------------------------------------------------------ inputs
     def receive(self, cmd: dict, t: float | None = None) -> None:
-        """A command arrived at ``t`` (default now). Thread-safe."""
+        """A command arrived at ``t`` (default now). Thread-safe. Raises
+        :class:`~services.domain.errors.Rejected` for a command outside the step window
+        (:meth:`check`): it is not stored and changes nothing."""
         t = self._now() if t is None else t
+        self.check(cmd)
         with self._cv:
             if self.latest is None or cmd["step"] >= self.latest["step"]:
                 self.latest, self.latest_recv = cmd, t
             self.received.setdefault(cmd["step"], t)
             self._cv.notify_all()
+
+    def check(self, cmd: dict) -> None:
+        """Raise :class:`~services.domain.errors.Rejected` unless ``cmd`` answers a published
+        state of the window: step s in [k - W, k] (k the current step, W ``window``) and time
+        t <= k dt (the time of state k). Above it is ``future``, below ``stale``."""
+        k, s, dt = self.sim.t, cmd["step"], self.sim.cfg.dt
+        t_max = k * dt + 1e-9
+        if s > k or cmd["t"] > t_max:
+            raise Rejected("future", f"command {s}: expected step <= {k} and t <= {k * dt:.3f} s (the state published "
+                                     f"last) but found step {s}, t = {cmd['t']:.3f} s")
+        if s < k - self.window:
+            raise Rejected("stale", f"command {s}: expected step >= {k - self.window} (current step {k} - W = "
+                                    f"{self.window}) but found step {s}")
 
     def observe(self) -> Observation:
         """Step k's observation; before the end it also records k's publish time (call it right
@@ -112,18 +139,28 @@ class EpisodeLoop:
     def _answered(self, step: int) -> bool:
         return self.latest is not None and self.latest["step"] == step
 
-    def wait_answer(self, stopping: Callable[[], bool] = lambda: False) -> bool:
+    def wait_answer(self, stopping: Callable[[], bool] = lambda: False, resend: Callable[[], None] | None = None,
+                    resend_after: float = 1.0) -> bool:
         """Lockstep: block until the command answering the current step is in (True), or
-        ``cmd_timeout`` passes or ``stopping()`` (False)."""
+        ``cmd_timeout`` passes or ``stopping()`` (False). ``resend()`` is called each time
+        ``resend_after`` seconds pass without the answer (outside the lock): a peer whose
+        subscription was not yet in place when the step was published gets it again."""
         k = self.sim.t
         end = self._now() + self.cmd_timeout
-        with self._cv:
-            while not self._answered(k):
-                left = end - self._now()
-                if left <= 0 or stopping():
-                    return False
-                self._cv.wait(min(left, 0.1))
-            return True
+        again = self._now() + resend_after
+        while True:
+            with self._cv:
+                while not self._answered(k):
+                    now = self._now()
+                    if now >= end or stopping():
+                        return False
+                    if resend is not None and now >= again:
+                        break
+                    self._cv.wait(min(end - now, again - now if resend is not None else 0.1, 0.1))
+                else:
+                    return True
+            resend()
+            again = self._now() + resend_after
 
     # ------------------------------------------------------------------ the step
     def decide(self) -> dict | None:

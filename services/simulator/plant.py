@@ -1,5 +1,6 @@
-"""Robot plants behind one interface: the in-process kinematic plant (this module) and, later,
-pybullet and a hardware bridge.
+"""Robot plants behind one interface (DESIGN decision 10): the kinematic plant (this module,
+eq. (2) integrated exactly) and the physics plant (:mod:`services.simulator.physics`, pybullet
+dynamics); :func:`make_plant` builds either by name. A hardware bridge takes their place.
 
 A plant holds the robot's state, applies velocity commands ``u = [v, phi_dot, q2_dot..q8_dot]``
 (9,) for one period under the robot's velocity and position limits, and reports the state.
@@ -7,13 +8,19 @@ A plant holds the robot's state, applies velocity commands ``u = [v, phi_dot, q2
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 
-from services.domain.errors import check_array
+from services.domain.errors import DarcValueError, check_array
 from services.domain.robot import NTHETA, NU, FetchModel
+
+log = logging.getLogger(__name__)
+
+PLANTS = ("kinematic", "physics")
+"""Names :func:`make_plant` accepts ("pybullet" is a deprecated alias of "physics")."""
 
 
 @dataclass(frozen=True)
@@ -74,3 +81,28 @@ class KinematicPlant:
         self._base = np.array([x + self.dt * uc[0] * np.cos(phi), y + self.dt * uc[0] * np.sin(phi), th[0]])
         self._arm = th[1:]
         return self.state()
+
+
+def make_plant(name: str, model: FetchModel, dt: float = 0.1, **options) -> Plant:
+    """The plant called ``name`` for ``model`` with control period ``dt`` (s).
+
+    name : "kinematic" (:class:`KinematicPlant`; takes no options but ``gui=False``) or
+        "physics" (:class:`~services.simulator.physics.PhysicsPlant`; ``options`` are the
+        fields of :class:`~services.simulator.physics.PhysicsConfig`: ``gui``, ``latency``,
+        ``encoder_noise``, ``seed``, ...). "pybullet" is accepted as an alias of "physics",
+        with a deprecation line in the log.
+    """
+    key = str(name).strip().lower()
+    if key == "pybullet":
+        log.warning("plant 'pybullet' is deprecated: it now names the physics plant; use 'physics'")
+        key = "physics"
+    if key == "kinematic":
+        extra = sorted(k for k, v in options.items() if not (k == "gui" and not v))
+        if extra:
+            raise DarcValueError(f"kinematic plant: expected no options (gui=False at most) but found {extra}")
+        return KinematicPlant(model, dt=dt)
+    if key == "physics":
+        from services.simulator.physics import PhysicsPlant  # pybullet is loaded only when asked for
+
+        return PhysicsPlant(model, dt=dt, **options)
+    raise DarcValueError(f"plant: expected one of {PLANTS} (or 'pybullet') but found {name!r}")

@@ -29,6 +29,8 @@ from services.domain import cost, human
 from services.domain.scenario import SCENARIOS, THETA_GIVEN
 from services.simulator.episode import Simulation, SimulationConfig
 from services.simulator.loop import EpisodeLoop, Observation
+from services.simulator.plant import PLANTS, make_plant
+from services.domain.steps import STEP_WINDOW
 
 log = logging.getLogger(__name__)
 
@@ -37,10 +39,15 @@ log = logging.getLogger(__name__)
 class SimulatorConfig:
     """robot : key prefix. scenario, steps, seed, eta : the episode. clock : lockstep or
     realtime; rate_hz : realtime rate (default 1/dt); cmd_timeout : lockstep wait (s).
-    plant : kinematic or pybullet (gui for a window). wait_for : services whose liveliness
+    plant : physics (pybullet dynamics: motors, wheels, gravity, contacts; the default) or
+    kinematic (the exact integrator of eq. (2), for reproducing the paper); gui : a pybullet
+    window. latency : actuation latency of the physics plant in periods; encoder_noise : std
+    (rad) of its joint-encoder noise; both 0 by default and seeded by ``seed``. wait_for : services whose liveliness
     tokens must be up before the episode starts. q_weight, r_weight, kappa : weights of the
     cost of eq. (20); alpha, sigma_std, sigma_is_std : the human model (DESIGN decision 4).
-    trace : write the per-step arrays (commands, costs, poses) to this .npz at the end."""
+    trace : write the per-step arrays (commands, costs, poses) to this .npz at the end.
+    step_window : W, a command is applied only if it answers one of the last W + 1 published
+    states and its time is not after the newest one's (proto/README.md, Step windows)."""
 
     robot: str = "fetch"
     scenario: str = "A"
@@ -51,8 +58,10 @@ class SimulatorConfig:
     clock: str = "lockstep"
     rate_hz: float = 0.0
     cmd_timeout: float = 10.0
-    plant: str = "pybullet"
+    plant: str = "physics"
     gui: bool = False
+    latency: int = 0
+    encoder_noise: float = 0.0
     wait_for: tuple = ("planner", "predictor")
     trace: str = ""
     start_timeout: float = 60.0
@@ -62,12 +71,18 @@ class SimulatorConfig:
     alpha: tuple = human.ALPHA
     sigma_std: tuple = human.SIGMA_STD
     sigma_is_std: bool = True
+    step_window: int = STEP_WINDOW
 
     def __post_init__(self):
+        if isinstance(self.step_window, bool) or not isinstance(self.step_window, int) or self.step_window < 0:
+            raise ValueError(f"step_window: expected an integer >= 0 but found {self.step_window!r}")
         if self.clock not in ("lockstep", "realtime"):
             raise ValueError(f"clock: expected 'lockstep' or 'realtime' but found {self.clock!r}")
-        if self.plant not in ("kinematic", "pybullet"):
-            raise ValueError(f"plant: expected 'kinematic' or 'pybullet' but found {self.plant!r}")
+        if self.plant not in PLANTS + ("pybullet",):
+            raise ValueError(f"plant: expected one of {list(PLANTS)} but found {self.plant!r}")
+        if self.plant == "kinematic" and (self.latency or self.encoder_noise):
+            raise ValueError("latency: the kinematic plant executes commands exactly; latency and encoder_noise "
+                             f"need plant = 'physics' but found plant = {self.plant!r}")
         if self.rate_hz < 0:
             raise ValueError(f"rate_hz: expected >= 0 but found {self.rate_hz}")
         self.episode()  # validates scenario and steps with the world's own messages
@@ -96,14 +111,12 @@ def wait_for_services(svc: Service, names, timeout: float) -> bool:
     return False
 
 
-def make_plant(cfg: SimulatorConfig, model: FetchModel):
-    if cfg.plant == "pybullet":
-        from services.simulator.pybullet_plant import PybulletPlant
-
-        return PybulletPlant(model, dt=cfg.dt, gui=cfg.gui)
-    from services.simulator.plant import KinematicPlant
-
-    return KinematicPlant(model, dt=cfg.dt)
+def build_plant(cfg: SimulatorConfig, model: FetchModel):
+    """The configured plant (services/simulator/plant.py::make_plant)."""
+    if cfg.plant == "kinematic":
+        return make_plant("kinematic", model, cfg.dt)
+    return make_plant(cfg.plant, model, cfg.dt, gui=cfg.gui, latency=cfg.latency,
+                      encoder_noise=cfg.encoder_noise, seed=cfg.seed)
 
 
 def state_msg(obs: Observation, torso: float) -> dict:
@@ -121,9 +134,10 @@ def run_loop(svc: Service, loop: EpisodeLoop, publish: Callable[[Observation], N
     at the end, the end state T with the cost of the last step."""
     next_tick = time.monotonic()
     while not loop.done and not svc.stopping:
-        publish(loop.observe())
-        if loop.clock == "lockstep":
-            loop.wait_answer(lambda: svc.stopping)
+        obs = loop.observe()
+        publish(obs)
+        if loop.clock == "lockstep":  # a step lost before a peer's subscription was in place is sent again
+            loop.wait_answer(lambda: svc.stopping, resend=lambda: publish(obs))
         else:
             next_tick = svc.wait_tick(next_tick, period)
         if svc.stopping:
@@ -136,13 +150,16 @@ def run_loop(svc: Service, loop: EpisodeLoop, publish: Callable[[Observation], N
 def serve(cfg: SimulatorConfig, transport: TransportConfig) -> dict | None:
     """Run one episode over Zenoh; return the episode summary (None if stopped early)."""
     model = FetchModel()
-    plant = make_plant(cfg, model)
+    plant = build_plant(cfg, model)
     sim = Simulation(cfg.episode(), model, plant)
     period = 1.0 / (cfg.rate_hz or 1.0 / cfg.dt)
-    loop = EpisodeLoop(sim, cfg.clock, period, cfg.cmd_timeout)
+    loop = EpisodeLoop(sim, cfg.clock, period, cfg.cmd_timeout, window=cfg.step_window)
     with Service("simulator", cfg.robot, transport) as svc:
         svc.install_signal_handlers()
         svc.status = loop.status
+        contacts = getattr(plant, "contacts", None)
+        if contacts is not None:
+            svc.counters = lambda: {f"contacts_{k}": float(v) for k, v in contacts().items()}
         put_state = svc.publisher(keys.state(cfg.robot), "robot_state")
         put_human = svc.publisher(keys.human(cfg.robot), "human_pose")
         put_episode = svc.publisher(keys.episode(cfg.robot), "episode", express=False)
@@ -159,6 +176,8 @@ def serve(cfg: SimulatorConfig, transport: TransportConfig) -> dict | None:
         svc.wait(0.5)  # let the peers' subscriptions reach us
         run_loop(svc, loop, publish, period)
         summary = loop.summary()
+        if contacts is not None:
+            summary["contacts"] = {k: float(v) for k, v in contacts().items()}
         for _ in range(3):  # the launcher may be a late subscriber: repeat the final report
             put_episode(summary)
             if svc.wait(0.2):
@@ -184,7 +203,11 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eta", type=float, help="disturbance strength (default 0.3)")
     p.add_argument("--clock", choices=("lockstep", "realtime"), help="lockstep (default) or realtime")
     p.add_argument("--rate", dest="rate_hz", type=float, help="realtime rate in Hz (default 1/dt)")
-    p.add_argument("--plant", choices=("kinematic", "pybullet"), help="simulated plant")
+    p.add_argument("--plant", choices=PLANTS + ("pybullet",),
+                   help="physics (pybullet dynamics, default) or kinematic (exact eq. (2)); pybullet = physics")
+    p.add_argument("--latency", type=int, help="physics plant: actuation latency in periods (default 0)")
+    p.add_argument("--encoder-noise", dest="encoder_noise", type=float,
+                   help="physics plant: joint-encoder noise std in rad (default 0), seeded by --seed")
     p.add_argument("--gui", action="store_true", help="pybullet window")
     p.add_argument("--wait-for", dest="wait_for", type=lambda s: tuple(x for x in s.split(",") if x),
                    help="comma-separated services whose liveliness tokens must be up before step 0")

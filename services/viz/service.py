@@ -13,7 +13,6 @@ Rerun entities are :class:`services.viz.rerun_log.RerunLogger`. Start it before 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
 import time
 from dataclasses import dataclass
@@ -98,8 +97,8 @@ def run(args: argparse.Namespace, parser: argparse.ArgumentParser | None = None)
     cfg = config_from_args(VizConfig, args, "viz", parser)
     if not cfg.record and not cfg.spawn:
         raise ConfigError("--record / --spawn: expected a .rrd path, --spawn or both but found neither")
-    # a reader only: in the secure profile it presents the client certificate
-    serve(cfg, dataclasses.replace(transport_from_args(args, "viz"), identity="client"))
+    # its own identity in the secure profile: it reads, serves its health and declares alive/viz
+    serve(cfg, transport_from_args(args, "viz"))
     return 0
 
 

@@ -1,0 +1,314 @@
+"""The planner's two variants (services/planner/core.py VARIANTS; docs/DECISIONS.md decision 9).
+
+``paper`` is Algorithm 1 as printed; ``darc`` (the default) prices a pose change at what eq. (20)
+charges for it, spreads it over several periods in the null space within the velocity limits,
+keeps the previous theta_bar* as a candidate and sees the joint limits (barrier in c(H), QP).
+"""
+
+import numpy as np
+import pytest
+
+from services.domain.candidates import dls_refine
+from services.domain.errors import DarcValueError
+from services.domain.robot import FetchModel, wrap_angle
+from services.domain.scenario import THETA_GIVEN
+from services.inprocess import EpisodeConfig, make_planner, run_episode
+from services.planner.core import (FINISH_TOL, POSE_TOL, VARIANT_FIELDS, VARIANTS, Planner, PlannerConfig,
+                                   limit_barrier, transition_weight, wrapped_delta)
+from services.sampler.generators import NullSpaceGenerator
+
+THETA0 = np.array(THETA_GIVEN)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return FetchModel()
+
+
+def window(model, H, rng, scale=0.01):
+    s0 = model.fk(THETA0)
+    w = s0 + np.cumsum(rng.normal(0, scale, (H + 1, 6)), axis=0)
+    w[0] = s0 + rng.normal(0, 0.02, 6)
+    return w
+
+
+def same_pose(model, theta0, n, rng, sigma=0.3):
+    """n configurations on theta0's end-effector pose (null-space steps of std ``sigma``, refined)."""
+    gen = NullSpaceGenerator(model, sigma=sigma, iters=8)
+    return gen.generate(theta0, n, rng).theta
+
+
+# ---------------------------------------------------------------------------- configuration
+def test_variant_resolves_its_fields_and_an_explicit_value_wins():
+    paper, darc = PlannerConfig(variant="paper"), PlannerConfig()
+    assert darc.variant == "darc"  # the product's default
+    assert paper.tau == paper.dt and paper.solver == "closed_form" and not paper.carry_over
+    assert paper.price == "kappa" and paper.limit_weight == 0 and not paper.spread
+    for f in VARIANT_FIELDS:
+        want = getattr(VARIANTS["darc"], f)
+        assert getattr(darc, f) == want, f
+    assert PlannerConfig(tau=1.0).tau == 1.0 and PlannerConfig(variant="paper", solver="qp").solver == "qp"
+    # resolved configurations compare (and hash) equal to their spelled-out twins
+    assert PlannerConfig(variant="paper") == PlannerConfig(variant="paper", tau=0.1, solver="closed_form")
+
+
+@pytest.mark.parametrize("kwargs, name", [
+    ({"variant": "literal"}, "variant"), ({"price": "cheap"}, "price"), ({"limit_weight": -1.0}, "limit_weight"),
+    ({"limit_margin": 0.0}, "limit_margin"), ({"transition_speed": 1.5}, "transition_speed"),
+    ({"carry_over": 1}, "carry_over"), ({"variant": "darc", "tau": 0.0}, "tau"),
+])
+def test_bad_variant_settings_name_the_field(kwargs, name):
+    with pytest.raises(DarcValueError, match=rf"^{name}: expected .* but found"):
+        PlannerConfig(**kwargs)
+
+
+def test_proto_lists_the_planner_variants():
+    from proto.schema import VARIANT_NAMES
+
+    assert set(VARIANT_NAMES) == set(VARIANTS)
+
+
+def test_plan_request_may_choose_the_variant():
+    """A request's variant comes with that variant's own definition, not the base's overrides."""
+    from services.planner.pool import planner_config_for
+
+    base = PlannerConfig(solver="closed_form")  # darc with an override
+    assert planner_config_for(base, {"variant": "paper"}) == PlannerConfig(variant="paper")
+    assert planner_config_for(base, {"variant": "darc"}) is base
+    assert planner_config_for(PlannerConfig(variant="paper"), {"variant": "darc"}) == PlannerConfig()
+
+
+# ---------------------------------------------------------------------------- pricing
+def test_transition_weight_is_what_eq20_charges_for_the_transition():
+    """Executing dtheta a fraction dt/tau of what is left per step: the control term |u_bar|^2_R
+    plus the pose term kappa |left|^2 summed over the steps equals dtheta' W dtheta."""
+    rng = np.random.default_rng(0)
+    R = np.diag(rng.uniform(0.5, 2.0, 9))
+    kappa, tau, dt = 1.7, 0.5, 0.1
+    dtheta = rng.normal(0, 0.1, 8)
+    left, charged = dtheta.copy(), 0.0
+    for _ in range(2000):
+        u_bar = left / tau
+        charged += u_bar @ R[1:, 1:] @ u_bar + kappa * left @ left
+        left = left - dt * u_bar
+    W = transition_weight(R, kappa, tau, dt)
+    assert dtheta @ W @ dtheta == pytest.approx(charged, rel=1e-9)
+    # tau = dt: one period, eq. (20) charges |dtheta / dt|^2_R + kappa |dtheta|^2 (101 |dtheta|^2 for R = I)
+    assert np.allclose(transition_weight(np.eye(9), 1.0, 0.1, 0.1), 101.0 * np.eye(8))
+
+
+def test_limit_barrier_is_per_joint(model):
+    lim = model.limits
+    far = THETA0[None].copy()
+    assert limit_barrier(far, model, 0.3)[0] == 0.0  # THETA_GIVEN is > 0.3 rad from every limit
+    at = far.copy()
+    at[0, 2] = lim.lower[2]  # one joint (shoulder lift) at its limit: 1, felt on its own
+    assert limit_barrier(at, model, 0.3)[0] == pytest.approx(1.0)
+    half = far.copy()
+    half[0, 2] = lim.lower[2] + 0.15
+    assert limit_barrier(half, model, 0.3)[0] == pytest.approx(0.25)
+
+
+def test_darc_prices_the_change_the_paper_does_not(model):
+    """Same candidates: the paper's c(H) charges kappa |dtheta|^2, darc's dtheta' W dtheta (+ barrier)."""
+    rng = np.random.default_rng(1)
+    cand = np.vstack([THETA0, same_pose(model, THETA0, 5, rng)])
+    win = window(model, 8, rng)
+    pp = Planner(PlannerConfig(variant="paper"), model=model).evaluate(cand, THETA0, np.zeros(2), win)
+    dd = Planner(PlannerConfig(), model=model).evaluate(cand, THETA0, np.zeros(2), win)
+    delta = wrapped_delta(cand, THETA0, model)
+    W = transition_weight(np.eye(9), 1.0, PlannerConfig().tau, 0.1)
+    extra = np.einsum("ni,ij,nj->n", delta, W, delta) - np.sum(delta**2, axis=1)
+    extra += PlannerConfig().limit_weight * limit_barrier(cand, model, PlannerConfig().limit_margin)
+    assert np.allclose(dd.J_star - pp.J_star, extra, rtol=1e-9, atol=1e-9)
+
+
+# ---------------------------------------------------------------------------- the transition
+def test_transition_stays_within_the_limits_and_on_the_pose(model):
+    """Far targets on the same pose: darc's step toward them stays within transition_speed of
+    the velocity limits and keeps f(theta0) within POSE_TOL; the paper's one-period command for
+    the same targets breaks the limits (so this test can fail)."""
+    rng = np.random.default_rng(2)
+    darc = Planner(PlannerConfig(), model=model)
+    paper = Planner(PlannerConfig(variant="paper"), model=model)
+    u_max = model.limits.u_max[1:]
+    s0 = model.fk(THETA0)
+    targets = same_pose(model, THETA0, 20, rng, sigma=0.6)
+    paper_over = 0
+    for tb in targets:
+        u_bar = darc.transition(THETA0, tb)
+        assert np.all(np.abs(u_bar) <= darc.config.transition_speed * u_max * (1 + 1e-6))
+        err = model.fk(THETA0 + darc.config.dt * u_bar) - s0
+        err[3:] = wrap_angle(err[3:])
+        assert np.max(np.abs(err)) <= POSE_TOL
+        assert np.dot(u_bar, wrapped_delta(tb, THETA0, model)) > 0  # it moves toward the target
+        paper_over += int(np.any(np.abs(paper.transition(THETA0, tb)) > u_max))
+    assert paper_over > 0
+
+
+def test_transition_reaches_the_target_in_the_null_space(model):
+    """Stepping the configuration by dt u_bar, plan after plan, converges on the target and
+    never leaves the end-effector pose by more than POSE_TOL on the way."""
+    rng = np.random.default_rng(3)
+    pl = Planner(PlannerConfig(), model=model)
+    tb = same_pose(model, THETA0, 1, rng, sigma=0.4)[0]
+    s0, th = model.fk(THETA0), THETA0.copy()
+    for _ in range(200):
+        th = th + pl.config.dt * pl.transition(th, tb)
+        err = model.fk(th) - s0
+        err[3:] = wrap_angle(err[3:])
+        assert np.max(np.abs(err)) <= POSE_TOL * 10  # each step within POSE_TOL of the last pose
+    assert np.max(np.abs(wrapped_delta(tb, th, model))) <= FINISH_TOL
+
+
+def test_command_within_the_velocity_limits_when_tracking_and_transition_add_up(model):
+    """A large tracking error and a far pose change at once: darc's command (QP with the
+    transition riding on each input) stays within u_max; the paper's breaks it."""
+    rng = np.random.default_rng(9)
+    win = window(model, 8, rng, scale=0.05)
+    win[0] = model.fk(THETA0) + np.array([0.3, -0.3, 0.2, 0, 0, 0])
+    cand = np.vstack([same_pose(model, THETA0, 1, np.random.default_rng(4), sigma=0.6), THETA0])
+    d = Planner(PlannerConfig(), model=model).plan(THETA0, np.zeros(2), win, candidates=cand[:1])
+    p = Planner(PlannerConfig(variant="paper"), model=model).plan(THETA0, np.zeros(2), win, candidates=cand[:1])
+    assert not d.exceeds_limits and np.all(np.abs(d.u) <= model.limits.u_max + 1e-8)
+    assert p.exceeds_limits
+
+
+def test_choice_does_not_flip_on_identical_inputs(model):
+    """The same state and reference plan after plan, each with a fresh candidate draw (sampling
+    noise): darc keeps its target unless a new one is better (the carried target is always in
+    the set), so the chosen J* never rises and no target left is taken again. The paper's
+    planner, with no memory, flips between draws."""
+    rng = np.random.default_rng(5)
+    win = window(model, 8, rng)
+    runs = {}
+    for variant in ("darc", "paper"):
+        pl = Planner(PlannerConfig(variant=variant), model=model, generator=NullSpaceGenerator(model, sigma=0.1), seed=7)
+        chosen, J = [], []
+        for _ in range(25):
+            res = pl.plan(THETA0, np.zeros(2), win)
+            chosen.append(res.theta_bar)
+            J.append(res.J_star[res.index])
+        runs[variant] = (np.array(chosen), np.array(J))
+    th, J = runs["darc"]
+    assert np.all(np.diff(J) <= 1e-9)
+    changes = [k for k in range(1, len(th)) if not np.allclose(th[k], th[k - 1], atol=1e-8)]
+    for k in changes:  # a target left is never chosen again
+        assert not any(np.allclose(th[k], th[j], atol=1e-8) for j in range(k - 1))
+    paper_changes = sum(not np.allclose(a, b, atol=1e-8) for a, b in zip(runs["paper"][0][1:], runs["paper"][0][:-1]))
+    assert len(changes) < paper_changes
+
+
+def test_carry_over_state_reset_and_stateless_requests(model):
+    rng = np.random.default_rng(6)
+    win = window(model, 8, rng)
+    pl = make_planner(PlannerConfig(), model, seed=0)
+    cand = np.vstack([THETA0, same_pose(model, THETA0, 1, rng, sigma=0.3)])
+    pl.plan(THETA0, np.zeros(2), win, candidates=cand)
+    assert pl.target is None  # explicit candidates (the plan queryable) keep no state
+    res = None
+    for _ in range(5):
+        res = pl.plan(THETA0, np.zeros(2), win)
+        if res.index != 0:
+            break
+    assert res.index != 0 and np.allclose(pl.target, res.theta_bar)
+    nxt = pl.plan(THETA0, np.zeros(2), win)
+    assert np.allclose(nxt.candidates[1], res.theta_bar, atol=1e-9)  # carried: right after theta0
+    pl.reset()
+    assert pl.target is None and pl.step == 0
+
+
+# ---------------------------------------------------------------------------- episodes
+def test_paper_variant_reproduces_todays_episode(model):
+    """`darc run --scenario A --method PO-HU --variant paper` gave C_total 106.21 before the
+    variants existed (experiments/paper/REPORT.md's A_N cells were computed with that code)."""
+    res = run_episode(EpisodeConfig(planner=PlannerConfig(method="PO-HU", variant="paper")), model)
+    assert round(res.total_cost, 2) == 106.21
+
+
+@pytest.mark.parametrize("scenario, paper_cost, bound", [("A", 2085.4, 450.0), ("B", 23882.5, 1200.0)])
+def test_runaway_episode_is_bounded(model, scenario, paper_cost, bound):
+    """Seed 1 at eta = 0.6, NPO-HU, kinematic plant: the human lifts the handle 0.42-0.46 m above
+    the design path and the shoulder-lift joint reaches its limit. The paper variant runs away
+    (C_total 2085 on A, 23 882 on B: it keeps commanding the joint held at its limit). The bound:
+    the tracking term alone cannot go below the workspace floor of this episode (82 on A, 519 on
+    B: per step the least |e|_Q^2 over all base positions and joint configurations within
+    limits; the pose is out of reach for ~90 steps), and a typical seed costs ~245 on either
+    trajectory at eta = 0.6 (seeds 0, 2-5); the bound is that plus the floor plus ~50 % margin,
+    and it is under 1/4 (A) and 1/19 (B) of the runaway. darc measured 340 (A) and 855 (B)."""
+    cfg = EpisodeConfig(scenario=scenario, steps=500, seed=1, planner=PlannerConfig(method="NPO-HU", eta=0.6))
+    res = run_episode(cfg, model)
+    assert res.total_cost < bound <= paper_cost / 4
+    assert res.saturated == 0  # the QP keeps every command within the velocity limits
+
+
+# ---------------------------------------------------------------------------- B(k) and the QP's offset
+def _lq_case(model, H=6, seed=12):
+    from services.planner import riccati as rc
+
+    rng = np.random.default_rng(seed)
+    ths = THETA0 + rng.normal(0, 0.05, (H, 8))
+    _, J = model.fk_jacobian(ths)
+    Bk = rc.input_matrix(ths[:, 0], J, 0.1)
+    r = model.fk(THETA0) + np.cumsum(rng.normal(0, 0.01, (H + 1, 6)), axis=0)
+    dist = PlannerConfig(eta=0.6).disturbance()
+    return Bk, rc.increments(r, dist), rng.normal(0, 0.02, 6), PlannerConfig().weights(), dist
+
+
+def test_time_varying_b_reduces_to_the_constant_one(model):
+    """B(k) all equal: rollout_varying = solve_reference, evaluate_numpy (N, H, 6, 9) = (N, 6, 9),
+    and the QP with B (H, 6, 9) = the QP with B (6, 9)."""
+    from services.planner import riccati as rc
+    from services.planner.constrained import solve_constrained
+
+    Bk, d, e0, w, dist = _lq_case(model)
+    H = len(d)
+    same = np.repeat(Bk[:1], H, axis=0)
+    u, e = rc.rollout_varying(same, d, e0, w)
+    ref = rc.solve_reference(Bk[0], d, e0, w, dist)
+    np.testing.assert_allclose(u, ref.u, atol=1e-10)
+    np.testing.assert_allclose(e, ref.e, atol=1e-12)
+    J4 = rc.evaluate_numpy(np.stack([same, Bk]), d, np.stack([e0, e0]), w, dist)
+    J3 = rc.evaluate_numpy(Bk[:1], d, e0, w, dist)
+    assert J4[0] == pytest.approx(J3[0], rel=1e-12) and J4[1] != pytest.approx(J3[0], rel=1e-6)
+    a = solve_constrained(same, d, e0, w, dist, u_max=model.limits.u_max)
+    b = solve_constrained(Bk[0], d, e0, w, dist, u_max=model.limits.u_max)
+    np.testing.assert_allclose(a.u, b.u, atol=1e-9)
+    # a varying B(k): the unconstrained QP's minimiser is the time-varying law along the mean path
+    c = solve_constrained(Bk, d, e0, w, dist)
+    np.testing.assert_allclose(c.u, rc.rollout_varying(Bk, d, e0, w)[0], atol=1e-8)
+
+
+def test_qp_offset_rides_on_every_input(model):
+    """With the pose control riding on each input, the QP keeps |u + u_offset| <= u_max and the
+    joint path of u + u_offset within the limits; a zero offset is the plain QP."""
+    from services.planner.constrained import joint_path, solve_constrained
+
+    Bk, d, e0, w, dist = _lq_case(model, H=8, seed=13)
+    lim = model.limits
+    th = THETA0.copy()
+    th[2] = lim.lower[2] + 0.02  # shoulder lift 0.02 rad from its limit
+    off = np.zeros((8, 9))
+    off[:, 3] = -0.6 * lim.u_max[3]  # the transition pushes it toward the limit
+    sol = solve_constrained(Bk[0], d, e0 + np.array([0, 0, 0.1, 0, 0, 0]), w, dist, u_max=lim.u_max,
+                            theta_bar=th, limits=lim, u_offset=off)
+    assert sol.status == "optimal" and sol.active
+    assert np.all(np.abs(sol.u + off) <= lim.u_max + 1e-9)
+    path = joint_path(th, sol.u + off)
+    assert np.all(model.within_limits(path, tol=1e-9))
+    plain = solve_constrained(Bk[0], d, e0, w, dist, u_max=lim.u_max, theta_bar=THETA0, limits=lim)
+    zero = solve_constrained(Bk[0], d, e0, w, dist, u_max=lim.u_max, theta_bar=THETA0, limits=lim,
+                             u_offset=np.zeros((8, 9)))
+    np.testing.assert_allclose(plain.u, zero.u, atol=1e-12)
+
+
+def test_service_config_passes_the_variant_to_the_planner():
+    """``darc planner --variant`` / ``darc up --variant``: PlannerServiceConfig.variant reaches
+    PlannerConfig (tau and solver as that variant says), and a bad one is refused by name."""
+    from services.planner.service import PlannerServiceConfig
+
+    assert PlannerServiceConfig().planner() == PlannerConfig()
+    paper = PlannerServiceConfig(variant="paper").planner()
+    assert paper == PlannerConfig(variant="paper") and paper.tau == paper.dt and paper.solver == "closed_form"
+    with pytest.raises(ValueError, match=r"^variant: expected one of \['darc', 'paper'\] but found 'nope'"):
+        PlannerServiceConfig(variant="nope")
