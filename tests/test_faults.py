@@ -198,3 +198,40 @@ def test_planner_health_ok_again_once_the_sampler_returns_after_a_plan_query_fou
         session.close()
         codes = stop_all(procs)
     assert codes == {n: 0 for n in names}, codes
+
+
+def test_an_alive_but_silent_sampler_costs_degraded_commands_not_missed_steps(tmp_path):
+    """A 'sampler' that holds its liveliness token and a candidates queryable that never replies:
+    the planner's wait is bounded (half the control period), so commands keep coming, marked
+    degraded, and the simulator keeps applying them."""
+    from tests.test_services import free_base_port, stop_all
+
+    base = free_base_port()
+    trace = tmp_path / "rt.npz"
+    names = ("predictor", "planner", "simulator")
+    args = {"predictor": (), "planner": (),  # the default waits: half of dt
+            "simulator": ("--clock", "realtime", "--rate", "10", "--steps", "100000", "--plant", "kinematic",
+                          "--wait-for", "planner,predictor", "--trace", str(trace))}
+    silent = zenoh.open(TransportConfig(listen=(loopback(base + OFFSET["sampler"]),),
+                                        connect=tuple(loopback(base + OFFSET[n]) for n in names)).to_zenoh())
+    held: list = []
+    silent.declare_queryable(keys.candidates("fetch"), held.append)  # never replies
+    token = silent.liveliness().declare_token(keys.alive("fetch", "sampler"))
+    procs = {n: launch(n, base, *args[n], log=tmp_path / f"{n}.log") for n in names}
+    w = Watch(base, logdir=tmp_path)
+    try:
+        w.wait(lambda c: sum(d for _, d, _, _ in c) >= 30, 120, "30 degraded commands with a silent sampler")
+        k0, n0 = w.step(), len(w.cmds)
+        w.wait(lambda c: len(c) >= n0 + 30, 60, "30 more commands")
+    finally:
+        w.close()
+        codes = stop_all(procs)
+        token.undeclare()
+        silent.close()
+    assert codes == {n: 0 for n in names}, codes
+    assert held, "the planner never asked the silent sampler"
+    recent = w.cmds[n0:]
+    assert all(d for _, d, _, _ in recent) and any("sampler" in note for _, _, note, _ in recent)
+    u = np.load(trace)["u_commanded"][k0 + 1:]
+    applied = ~np.isnan(u[:, 0])
+    assert len(u) >= 25 and applied.mean() > 0.9, f"commands applied at {applied.mean():.0%} of {len(u)} steps"
