@@ -17,19 +17,7 @@ from services.planner.core import (FINISH_TOL, POSE_TOL, VARIANT_FIELDS, VARIANT
                                    limit_barrier, transition_weight, wrapped_delta)
 from services.sampler.generators import NullSpaceGenerator
 
-THETA0 = np.array(THETA_GIVEN)
-
-
-@pytest.fixture(scope="module")
-def model():
-    return FetchModel()
-
-
-def window(model, H, rng, scale=0.01):
-    s0 = model.fk(THETA0)
-    w = s0 + np.cumsum(rng.normal(0, scale, (H + 1, 6)), axis=0)
-    w[0] = s0 + rng.normal(0, 0.02, 6)
-    return w
+from tests.test_planner import THETA0, model, window  # noqa: F401  (the shared fixture and reference window)
 
 
 def same_pose(model, theta0, n, rng, sigma=0.3):
