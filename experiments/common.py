@@ -1,36 +1,10 @@
-"""Command-line helpers shared by the report commands (table3, cvae)."""
+"""Command-line helpers shared by the report commands (table3, cvae, physics)."""
 
 from __future__ import annotations
 
 import argparse
-import shlex
-from typing import Callable
 
-
-def command_line(prog: str, args: argparse.Namespace, add_args: Callable[[argparse.ArgumentParser], None]) -> str:
-    """The command that reproduces ``args``: ``prog`` and every flag whose value differs from its default.
-
-    Flags follow the order of ``add_args``; a flag's name is ``--`` + its dest with ``_`` as ``-``
-    (the convention of every report's ``add_args``). Attributes of ``args`` that ``add_args`` does
-    not declare (a parent parser's ``func``, ``target``, ...) are left out, so this works for the
-    report's own parser and for a subparser mounted in ``darc``.
-    """
-    p = argparse.ArgumentParser(add_help=False)
-    add_args(p)
-    words = [prog]
-    for dest, default in vars(p.parse_args([])).items():
-        value = getattr(args, dest, default)
-        if value == default:
-            continue
-        flag = "--" + dest.replace("_", "-")
-        if value is True:
-            words.append(flag)
-        elif isinstance(value, list):
-            for v in value:
-                words += [flag, shlex.quote(str(v))]
-        else:
-            words += [flag, shlex.quote(str(value))]
-    return " ".join(words)
+from services.runtime.config import command_line  # noqa: F401  (re-exported for the reports)
 
 
 def comma_list(flag: str, text: str, choices=None, kind=str) -> list:
@@ -56,3 +30,11 @@ def check_positive(args: argparse.Namespace, names) -> None:
         v = getattr(args, name)
         if v is not None and v < 1:
             raise ValueError(f"--{name.replace('_', '-')}: expected an integer >= 1 but found {v}")
+
+
+def save_figure(plt, fig, path) -> str:
+    """Lay out ``fig``, write it to ``path`` (PNG, 110 dpi), close it; the path as a string."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)

@@ -50,16 +50,13 @@ def specs(trials: int, steps: int, variant: str) -> list[dict]:
 
 def run_one(s: dict) -> dict:
     """One in-process episode (nominal reference, Q = 1500 I6) on the spec's plant."""
-    import dataclasses
-
     from services.domain.robot import FetchModel
     from services.inprocess import EpisodeConfig, run_episode
     from services.planner.core import PlannerConfig
     from services.simulator.plant import make_plant
 
     model = FetchModel()
-    kw = {"variant": s["variant"]} if "variant" in {f.name for f in dataclasses.fields(PlannerConfig)} else {}
-    pc = PlannerConfig(method=s["method"], H=s["H"], eta=s["eta"], **kw)
+    pc = PlannerConfig(method=s["method"], H=s["H"], eta=s["eta"], variant=s["variant"])
     opts = {"seed": s["seed"]} if s["plant"] == "physics" else {}
     plant = make_plant(s["plant"], model, pc.dt, **opts)
     t0 = time.perf_counter()
@@ -165,8 +162,7 @@ def add_args(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from experiments.common import check_positive
-    from services.runtime.config import spelled_out
+    from experiments.common import check_positive, command_line
 
     check_positive(args, ("trials", "steps", "workers"))
     out = Path(args.out)
@@ -179,7 +175,7 @@ def run(args: argparse.Namespace) -> int:
         run_all(todo, cache, args.workers)
     wall = (time.perf_counter() - t0) / 60
     res = summarise(load_cache(cache), args.trials, args.steps, args.variant)
-    meta = {"command": spelled_out("darc experiment physics", args), "trials": args.trials, "steps": args.steps,
+    meta = {"command": command_line("darc experiment physics", args, add_args), "trials": args.trials, "steps": args.steps,
             "workers": args.workers, "variant": args.variant, "wall_min": wall, "episodes_run": len(todo)}
     (out / "results.json").write_text(json.dumps({"meta": meta, **res}, indent=1))
     (out / "REPORT.md").write_text(render(res, meta))

@@ -38,25 +38,25 @@ ORDER = ("sampler", "predictor", "planner", "simulator")
 OFFSET = {"simulator": 1, "predictor": 2, "sampler": 3, "planner": 4, "bridge": 5, "viz": 6, "launcher": 9}
 
 
+def port_free(port: int) -> bool:
+    """Whether ``port`` can be bound on 127.0.0.1 now."""
+    import socket
+
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
 def free_base_port() -> int:
     """A base port whose block base+1..base+9 (every offset of the mesh) is free on loopback,
     for running several meshes side by side (tests, experiment episodes over the services)."""
-    import socket
-
-    import numpy as np
-
     rng = np.random.default_rng()
     for _ in range(500):
         base = int(rng.integers(20000, 60000) // 10 * 10)
-        ok = True
-        for off in range(1, 10):
-            with socket.socket() as s:
-                try:
-                    s.bind(("127.0.0.1", base + off))
-                except OSError:
-                    ok = False
-                    break
-        if ok:
+        if all(port_free(base + off) for off in range(1, 10)):
             return base
     raise RuntimeError("no free loopback port block")
 
@@ -79,16 +79,11 @@ def started_services(a: argparse.Namespace) -> tuple[str, ...]:
 
 def check_ports(base_port: int, names) -> None:
     """Every listening port of the mesh free on loopback, or a ConfigError that says which."""
-    import socket
-
     for name in (*names, "launcher"):
         port = base_port + OFFSET[name]
-        with socket.socket() as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                raise ConfigError(f"--base-port {base_port}: port {port} ({name}) on 127.0.0.1 is in use "
-                                  f"(another darc up?); choose a free block with --base-port N") from None
+        if not port_free(port):
+            raise ConfigError(f"--base-port {base_port}: port {port} ({name}) on 127.0.0.1 is in use "
+                              f"(another darc up?); choose a free block with --base-port N")
 
 
 class Launcher:

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.common import save_figure
 from experiments.cvae_report.stats import JOINTS, POSE
 from experiments.paper_data import PAPER_FIG4C_RANGE
 
@@ -32,13 +33,6 @@ def figures(card: dict, t1: dict, fig_dir: Path) -> dict:
     return paths
 
 
-def _save(plt, fig, path: Path) -> str:
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return str(path)
-
-
 def _loss(plt, hist: list[dict], path: Path) -> str:
     """(a) training and validation loss per epoch (log scale), with the validation terms if recorded."""
     ep = [h["epoch"] for h in hist]
@@ -53,7 +47,7 @@ def _loss(plt, hist: list[dict], path: Path) -> str:
     ax.set_ylabel("loss")
     ax.set_title("(a) CVAE training / validation loss")
     ax.legend()
-    return _save(plt, fig, path)
+    return save_figure(plt, fig, path)
 
 
 def _pose_mse(plt, t1: dict, path: Path) -> str:
@@ -69,7 +63,7 @@ def _pose_mse(plt, t1: dict, path: Path) -> str:
     ax.set_ylabel("pose MSE")
     ax.set_title("(c) MSE between predicted and desired end-effector pose")
     ax.legend(fontsize=8)
-    return _save(plt, fig, path)
+    return save_figure(plt, fig, path)
 
 
 def _pose_parts(plt, t1: dict, sl: slice, names, unit: str, title: str, path: Path) -> str:
@@ -87,7 +81,7 @@ def _pose_parts(plt, t1: dict, sl: slice, names, unit: str, title: str, path: Pa
         a.set_xlabel("candidate")
     axs[0].legend(fontsize=8)
     fig.suptitle(f"{title}: predicted vs desired end-effector")
-    return _save(plt, fig, path)
+    return save_figure(plt, fig, path)
 
 
 def _joint_variation(plt, t1: dict, path: Path) -> str:
@@ -100,4 +94,4 @@ def _joint_variation(plt, t1: dict, path: Path) -> str:
     ax.set_xticks(np.arange(8), JOINTS)
     ax.set_ylabel("theta - theta_given (rad)")
     ax.set_title("(f) Variation in joint angles from the given joint angles (20 candidates)")
-    return _save(plt, fig, path)
+    return save_figure(plt, fig, path)

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.common import save_figure
 from experiments.episodes import FIG5_METHODS, FIG5_TRIALS
 from experiments.paper_data import METHOD_ORDER
 from experiments.table3.grid import traj_of
@@ -42,13 +43,6 @@ def figures(specs: list[dict], results: list[dict], out: Path) -> list[str]:
     return made
 
 
-def _save(plt, fig, path: Path) -> str:
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return str(path)
-
-
 def _figure5(plt, sel: dict, path: Path) -> str | None:
     """Rows: trajectories; columns: x, y, z of human and end effector, then the mean tracking error."""
     order = [t for t in ("A_N", "B_N", "A_P", "B_P") if any((t, m) in sel for m in FIG5_METHODS)]
@@ -67,7 +61,7 @@ def _figure5(plt, sel: dict, path: Path) -> str | None:
         if i == len(order) - 1:
             axes[i][3].set_xlabel("t (s)")
     fig.suptitle("Figure 5: tracking in x, y, z (Q = 1500 I6, eta = 0.3, up to 10 trials)")
-    return _save(plt, fig, path)
+    return save_figure(plt, fig, path)
 
 
 def _axis_tracks(ax, sel: dict, tr: str, j: int) -> None:
@@ -119,4 +113,4 @@ def _figure6(plt, sel: dict, tr: str, path: Path) -> str | None:
     a2.set_ylabel("accumulated cost")
     a2.legend(fontsize=8)
     fig.suptitle(f"Figure 6{'' if tr == 'A_N' else ' (extra)'}: {tr}, Q = 1500 I6, R = I9, eta = 0.3")
-    return _save(plt, fig, path)
+    return save_figure(plt, fig, path)

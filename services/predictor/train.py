@@ -14,7 +14,7 @@ import time
 
 import torch
 
-from services.runtime.config import spelled_out
+from services.runtime.config import command_line
 from services.predictor.lstm import HIDDEN, make_windows, save_model, train
 from services.predictor.paths import DESIGN_WAYPOINTS, ETA_RANGE, HOLDOUT_MARGIN, training_paths
 
@@ -38,7 +38,7 @@ def train_main(argv: list[str] | None = None) -> dict:
 
 
 def run(args: argparse.Namespace) -> dict:
-    cmd = spelled_out("darc train lstm", args)
+    cmd = command_line("darc train lstm", args, add_args)
     torch.set_num_threads(1)
     t0 = time.time()
     paths, etas = training_paths(args.paths, args.seed)

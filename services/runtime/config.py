@@ -11,9 +11,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+import shlex
 import tomllib
 import typing
 from pathlib import Path
+from typing import Callable
 
 import tomli_w
 
@@ -131,9 +133,27 @@ def service_parser(prog: str, description: str) -> argparse.ArgumentParser:
     return argparse.ArgumentParser(prog=prog, description=description, argument_default=argparse.SUPPRESS)
 
 
-def spelled_out(prog: str, args: argparse.Namespace, skip=("command", "target", "verbose")) -> str:
-    """``prog`` followed by every valued flag of ``args`` (booleans and callables left out): the
-    command that reproduces a run, for a model card or a report."""
-    flags = [f"--{k.replace('_', '-')} {v}" for k, v in sorted(vars(args).items())
-             if v is not None and not isinstance(v, bool) and not callable(v) and k not in skip and not k.startswith("_")]
-    return " ".join([prog, *flags])
+def command_line(prog: str, args: argparse.Namespace, add_args: Callable[[argparse.ArgumentParser], None]) -> str:
+    """The command that reproduces ``args``: ``prog`` and every flag whose value differs from its default.
+
+    Flags follow the order of ``add_args``; a flag's name is ``--`` + its dest with ``_`` as ``-``
+    (the convention of every report's ``add_args``). Attributes of ``args`` that ``add_args`` does
+    not declare (a parent parser's ``func``, ``target``, ...) are left out, so this works for the
+    report's own parser and for a subparser mounted in ``darc``.
+    """
+    p = argparse.ArgumentParser(add_help=False)
+    add_args(p)
+    words = [prog]
+    for dest, default in vars(p.parse_args([])).items():
+        value = getattr(args, dest, default)
+        if value == default:
+            continue
+        flag = "--" + dest.replace("_", "-")
+        if value is True:
+            words.append(flag)
+        elif isinstance(value, list):
+            for v in value:
+                words += [flag, shlex.quote(str(v))]
+        else:
+            words += [flag, shlex.quote(str(value))]
+    return " ".join(words)

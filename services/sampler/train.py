@@ -9,7 +9,7 @@ import time
 
 import torch
 
-from services.runtime.config import spelled_out
+from services.runtime.config import command_line
 from services.sampler.cvae import CVAE, save_model, train
 from services.sampler.dataset import make_dataset
 
@@ -37,7 +37,7 @@ def train_main(argv: list[str] | None = None) -> dict:
 
 
 def run(args: argparse.Namespace) -> dict:
-    cmd = spelled_out("darc train cvae", args)
+    cmd = command_line("darc train cvae", args, add_args)
     torch.set_num_threads(1)
     t0 = time.time()
     data = make_dataset(args.samples, args.seed, args.perturb)
