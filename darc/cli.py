@@ -276,10 +276,12 @@ def _bench_loop(args) -> int:
     from services.launcher import bench_loop
 
     res = bench_loop(rate=args.rate, seconds=args.seconds, method=args.method, base_port=args.base_port,
-                     generator=args.generator, backend=args.backend, speculate=not args.no_speculate, plant=args.plant)
+                     generator=args.generator, backend=args.backend, speculate=not args.no_speculate, plant=args.plant,
+                     load=args.load, rt_priority=args.rt_priority, nice=args.nice, cpus=args.cpus,
+                     switch_interval=args.switch_interval)
     print(json.dumps(res) if args.json else
-          f"{res['rate_hz']:g} Hz, {res['steps']} steps: missed {res['missed']}, state->command "
-          f"p50 {res['p50_ms']:.2f} ms, p99 {res['p99_ms']:.2f} ms")
+          f"{res['rate_hz']:g} Hz, {res['steps']} steps, load {res['load']}: missed {res['missed']}, state->command "
+          f"p50 {res['p50_ms']:.2f} ms, p99 {res['p99_ms']:.2f} ms (load average {res['loadavg_1min']})")
     return 0 if res.get("ok", True) else 1
 
 
@@ -326,6 +328,8 @@ def _bench_json(module: str, fn: str, **kw):
 
 
 def add_bench_args(b: argparse.ArgumentParser) -> None:
+    from services.runtime.affinity import add_sched_args
+
     sub = b.add_subparsers(dest="target", required=True, metavar="TARGET")
     pl = sub.add_parser("planner", help="evaluating a candidate set (Table 5 grid, one core)")
     pl.add_argument("--repeats", type=int, default=300, help="plans per cell (default 300)")
@@ -347,6 +351,9 @@ def add_bench_args(b: argparse.ArgumentParser) -> None:
     lo.add_argument("--backend", default="nominal", help="predictor backend (default nominal)")
     lo.add_argument("--no-speculate", action="store_true", help="planner without the speculative candidate draw")
     lo.add_argument("--base-port", type=int, default=7450, help="mesh base port (default 7450)")
+    lo.add_argument("--load", type=int, default=0, metavar="N",
+                    help="N busy-loop processes at normal priority beside the services for the whole run (default 0)")
+    add_sched_args(lo)
     lo.set_defaults(func=_bench_loop)
     ld = sub.add_parser("plan-load", help="concurrent clients querying the plan queryable at a fixed total rate")
     ld.add_argument("--clients", type=int, default=4, help="concurrent clients (default 4)")

@@ -161,6 +161,8 @@ SCHEMAS: dict[str, tuple[Field, ...]] = {
         F("last_error", "str", required=False),
         F("state", "str", choices=("ok", "degraded")),
         F("counters", "map", required=False, doc="service-specific counters (simulator: contacts_self, contacts_ground, ...)"),
+        F("scheduling", "str", required=False,
+          doc="what --rt-priority/--nice/--cpus obtained, e.g. 'fifo 50, nice 0, cpus 1' (refusals in brackets)"),
     ),
     "episode": (
         F("scenario", "str"),

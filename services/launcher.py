@@ -30,6 +30,8 @@ from proto import codec, keys
 from services.domain.scenario import SCENARIOS
 from services.runtime.config import ConfigError
 from services.runtime.transport import TransportConfig, loopback
+from services.domain.candidates import LATE_CANDIDATES
+from services.runtime.affinity import add_sched_args
 from services.upconfig import SHORTCUTS, render, resolve
 
 log = logging.getLogger(__name__)
@@ -171,26 +173,36 @@ def up_namespace(**kw) -> argparse.Namespace:
 
 def bench_loop(rate: float = 100.0, seconds: float = 60.0, method: str = "PO-HU", base_port: int = 7450,
                generator: str = "nullspace", backend: str = "nominal", speculate: bool = True,
-               plant: str = "physics") -> dict:
+               plant: str = "physics", load: int = 0, **sched) -> dict:
     """All services as processes, realtime simulator at ``rate``: state published -> command
-    received latency and missed steps (``darc bench loop``)."""
+    received latency and missed steps (``darc bench loop``). ``load`` busy processes at normal
+    priority run beside them for the whole run; ``sched``: the control path's ``rt_priority``,
+    ``nice``, ``cpus``, ``switch_interval`` (as ``darc up``)."""
     import contextlib
     import io
+
+    from services.bench.load import busy_load
 
     steps = int(round(rate * seconds))
     a = up_namespace(clock="realtime", rate=rate, steps=steps, method=method, base_port=base_port, json=True,
                      max_missed=1.0,  # the bench measures missed steps: it does not fail on them
-                     generator=generator, backend=backend, speculate=speculate, plant=plant, timeout=seconds * 3 + 120)
+                     generator=generator, backend=backend, speculate=speculate, plant=plant, timeout=seconds * 3 + 120,
+                     **{k: v for k, v in sched.items() if v not in (None, False)})
     buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
+    with busy_load(load, seconds * 3 + 180), contextlib.redirect_stdout(buf):
         code = run(a)
+    load_avg = os.getloadavg()[0]
+    head = {"rate_hz": rate, "load": load, "loadavg_1min": round(load_avg, 2), "plant": plant, "method": method,
+            "generator": generator, "backend": backend, "speculate": speculate,
+            "sched": {k: v for k, v in sched.items() if v not in (None, False)}}
     if code != 0:
-        return {"rate_hz": rate, "steps": 0, "missed": steps, "p50_ms": float("nan"), "p99_ms": float("nan"),
+        return {**head, "steps": 0, "missed": steps, "p50_ms": float("nan"), "p99_ms": float("nan"),
                 "ok": False, "error": f"darc up exited {code}"}
     res = json.loads(buf.getvalue())
-    return {"rate_hz": rate, "steps": res["steps"], "missed": res["missed_steps"], "p50_ms": res.get("latency_p50_ms"),
-            "p99_ms": res.get("latency_p99_ms"), "method": method, "generator": generator, "backend": backend,
-            "speculate": speculate, "plant": plant, "planner_timings_ms": res.get("planner_timings_ms", {}), "ok": True}
+    return {**head, "steps": res["steps"], "missed": res["missed_steps"], "p50_ms": res.get("latency_p50_ms"),
+            "p99_ms": res.get("latency_p99_ms"),
+            "late_candidate_steps": res.get("late_candidate_steps"), "degraded_steps": res.get("degraded_steps"),
+            "total_cost": res.get("total_cost"), "planner_timings_ms": res.get("planner_timings_ms", {}), "ok": True}
 
 
 def run_bridge(a: argparse.Namespace, la: "Launcher") -> int:
@@ -224,6 +236,7 @@ class _Watch:
         self.result: dict = {}
         self.timings: dict[str, list[float]] = {}
         self.steps = steps
+        self.late = 0  # commands planned without their (late) candidate set
         transport = TransportConfig(listen=(loopback(a.base_port + OFFSET["launcher"]),),
                                     connect=tuple(loopback(a.base_port + OFFSET[n]) for n in started_services(a)),
                                     secure=a.secure, identity="client")
@@ -248,6 +261,8 @@ class _Watch:
             return
         for name, ms in msg.get("timings", {}).items():
             self.timings.setdefault(name, []).append(ms)
+        if msg.get("note", "").startswith(LATE_CANDIDATES) or f"; {LATE_CANDIDATES}" in msg.get("note", ""):
+            self.late += 1
 
     def close(self) -> None:
         for s in self.subs:
@@ -311,6 +326,7 @@ def _report(a: argparse.Namespace, la: Launcher, w: _Watch, wall: float, codes: 
                           eta=sim.eta, H=pl.H, q_weight=pl.q_weight, steps=r["steps"], total_cost=r["total_cost"],
                           tracking_error_m=r["tracking_error"], saturated_steps=r["saturated_steps"],
                           exceeded_steps=None, missed_steps=r["missed"], degraded_steps=r.get("degraded_steps", 0),
+                          late_candidate_steps=w.late,
                           plan_p50_ms=float(np.median(total)), plan_p99_ms=float(np.percentile(total, 99)),
                           latency_p50_ms=r.get("latency_p50_ms"), latency_p99_ms=r.get("latency_p99_ms"),
                           planner_timings_ms=timings, contacts=r.get("contacts"), exit_codes=codes, wall_s=wall)
@@ -425,6 +441,9 @@ def _episode_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--trace", default=S, metavar="FILE.npz", help="simulator writes per-step arrays to this file")
     g.add_argument("--record", default=S, metavar="FILE.rrd", help="record the episode for Rerun (starts the viz service)")
     g.add_argument("--spawn", action="store_true", default=S, help="stream the episode to a spawned Rerun viewer")
+    r = p.add_argument_group("scheduling of the control path: simulator or bridge, planner, sampler, predictor "
+                             "(docs/REALTIME.md)")
+    add_sched_args(r, default=S)
 
 
 def add_args(p: argparse.ArgumentParser) -> None:

@@ -11,8 +11,10 @@ One path, in this order (later wins):
    the planner's drift from the predictor's backend (DESIGN decision 6); the planner's clock
    from the simulator's (realtime with the bridge), which sets how it takes its forecast
    (lockstep: this step's own; realtime: the newest, shifted); in lockstep the planner
-   waits for the sampler and the forecast as long as it takes (30 s), in realtime at most half
-   the control period; the planner puts its
+   waits for the sampler and the forecast as long as it takes (30 s), in realtime for the forecast
+   at most half the control period, for a (speculative) draw one period, and for a step's
+   candidate set a quarter of it, taking a speculative set
+   drawn within SPECULATE_TOL of the state's configuration; the planner puts its
    candidates in commands when a viewer records; the simulator waits for every started service.
 
 The resolved tables are written to one TOML file that every service is started with
@@ -36,6 +38,9 @@ CONFIG_CLASSES = {
     "bridge": "services.bridge.service:BridgeServiceConfig",
     "viz": "services.viz.service:VizConfig",
 }
+
+CONTROL_PATH = ("simulator", "bridge", "planner", "sampler", "predictor")
+"""The services that ``--rt-priority``, ``--nice``, ``--cpus`` and ``--switch-interval`` apply to."""
 
 SHORTCUTS: dict[str, tuple[str, tuple[tuple[str, str], ...]]] = {
     # darc up dest: (flag, ((service, field), ...))
@@ -61,6 +66,8 @@ SHORTCUTS: dict[str, tuple[str, tuple[tuple[str, str], ...]]] = {
     "max_missed": ("--max-missed", (("simulator", "max_missed"),)),
     "record": ("--record", (("viz", "record"),)),
     "spawn": ("--spawn", (("viz", "spawn"),)),
+    **{name: (flag, tuple((s, name) for s in CONTROL_PATH)) for name, flag in (
+        ("rt_priority", "--rt-priority"), ("nice", "--nice"), ("cpus", "--cpus"), ("switch_interval", "--switch-interval"))},
 }
 """The ``darc up`` flags that set service fields."""
 
@@ -70,6 +77,14 @@ SHARED = ("robot", "scenario", "steps", "seed", "eta", "q_weight", "dt", "alpha"
 LOCKSTEP_WAIT_S = 30.0
 """Lockstep planner waits for the sampler and the forecast (a loaded machine must not change
 the result); realtime keeps the planner's own short waits and degrades instead."""
+
+
+CANDIDATE_WAIT = 0.25
+"""In realtime, the fraction of the control period a step waits for its candidate set."""
+SPECULATE_TOL = 5e-3
+"""In realtime, the planner's speculate_tol (rad): the physics plant's servo lag between
+integrate(theta0(k), u(k)) and theta0(k+1) is 2e-3 rad at the median, 5e-3 at the 90th
+percentile (a 150-step lockstep episode, ``darc up --trace``; docs/REALTIME.md)."""
 
 
 def config_class(service: str):
@@ -141,8 +156,15 @@ def _derive(t: _Tables, a: argparse.Namespace) -> None:
     for field in ("sampler_timeout", "forecast_timeout"):
         if lockstep and not t.is_set("planner", field):
             t.set("planner", field, LOCKSTEP_WAIT_S, "--clock lockstep")
+        elif period and field == "sampler_timeout" and not t.is_set("planner", field):
+            # realtime: the draws are speculative, off the control path (candidate_wait bounds the step)
+            t.set("planner", field, period, "--clock realtime: one control period")
         elif period and not t.is_set("planner", field):  # realtime: a silent peer costs a degraded step, never a missed one
             t.set("planner", field, period / 2, "--clock realtime: half the control period")
+    if period and not lockstep and "planner" in t.services and not t.is_set("planner", "candidate_wait"):
+        t.set("planner", "candidate_wait", period * CANDIDATE_WAIT, "--clock realtime: a quarter of the control period")
+    if not lockstep and "planner" in t.services and not t.is_set("planner", "speculate_tol"):
+        t.set("planner", "speculate_tol", SPECULATE_TOL, "--clock realtime: a plant's servo lag")
     if "viz" in t.services and not t.is_set("planner", "publish_candidates"):
         t.set("planner", "publish_candidates", True, "--record/--spawn")
     if "simulator" in t.services and not t.is_set("simulator", "wait_for"):

@@ -50,9 +50,10 @@ def test_derived_values_apply_only_where_nobody_set_them(tmp_path):
     assert c["planner"].drift == "mean" and c["planner"].sampler_timeout == 30.0
     assert set(c["simulator"].wait_for) == {"sampler", "predictor", "planner"}
     c = resolve(up_namespace(backend="lstm", drift="add", clock="realtime"), EPISODE)
-    assert c["planner"].drift == "add" and c["planner"].sampler_timeout == c["planner"].forecast_timeout == 0.05
-    c = resolve(up_namespace(clock="realtime", rate=100.0), EPISODE)  # waits: at most half the control period
-    assert c["planner"].sampler_timeout == c["planner"].forecast_timeout == 0.005
+    assert c["planner"].drift == "add" and c["planner"].forecast_timeout == 0.05 and c["planner"].sampler_timeout == 0.1
+    c = resolve(up_namespace(clock="realtime", rate=100.0), EPISODE)  # forecast: half the period; a draw: one
+    assert c["planner"].forecast_timeout == 0.005 and c["planner"].sampler_timeout == 0.01
+    assert c["planner"].candidate_wait == 0.0025
     f = toml(tmp_path, "[planner]\nsampler_timeout = 5.0\n")
     assert resolve(up_namespace(config=f), EPISODE)["planner"].sampler_timeout == 5.0
 

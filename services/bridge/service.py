@@ -25,6 +25,7 @@ from services.bridge import rmw_zenoh
 from services.bridge.core import BridgeConfig, BridgeCore, StampError, arm_velocities_from_u, twist_from_u
 from services.runtime.config import add_service_args, config_from_args, service_parser, setup_logging
 from services.runtime.service import Service
+from services.runtime.affinity import SchedFields, add_sched_args
 from services.runtime.transport import TransportConfig, add_transport_args, transport_from_args
 
 log = logging.getLogger(__name__)
@@ -37,7 +38,7 @@ POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 
 
 @dataclass(frozen=True)
-class BridgeServiceConfig:
+class BridgeServiceConfig(SchedFields):
     """robot : DARC key prefix. rate_hz, deadman_periods, stale_after, human_stale_after,
     torso : see :class:`services.bridge.core.BridgeConfig`. max_stamp_offset : a ROS message
     whose header stamp is further than this (s) from the bridge's wall clock, past or future, is
@@ -68,6 +69,7 @@ class BridgeServiceConfig:
     human_topic: str = "/human/handle_pose"
 
     def __post_init__(self):
+        super().__post_init__()
         if self.distro not in rmw_zenoh.DISTROS:
             raise ValueError(f"distro: expected one of {sorted(rmw_zenoh.DISTROS)} but found {self.distro!r}")
         if not 0 <= self.domain_id <= 232:
@@ -100,7 +102,7 @@ def serve(cfg: BridgeServiceConfig, transport: TransportConfig, ready: threading
     """Run the bridge until SIGINT/SIGTERM (or ``stop`` is set); returns the core (counters)."""
     core = BridgeCore(cfg.core())
     lock = threading.Lock()
-    with BridgeService("bridge", cfg.robot, transport) as svc:
+    with BridgeService("bridge", cfg.robot, transport, sched=cfg.scheduling()) as svc:
         svc.core = core
         svc.install_signal_handlers()
         put_state = svc.publisher(keys.state(cfg.robot), "robot_state")
@@ -193,6 +195,7 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--joint-states", dest="joint_states_topic", help="sensor_msgs/JointState topic")
     p.add_argument("--odom", dest="odom_topic", help="nav_msgs/Odometry topic")
     p.add_argument("--human-topic", dest="human_topic", help="the human handle's pose topic")
+    add_sched_args(p)
     add_transport_args(p)
 
 

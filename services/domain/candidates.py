@@ -15,6 +15,11 @@ import numpy as np
 from services.domain.robot import FetchModel, wrap_angle
 
 
+LATE_CANDIDATES = "candidates late"
+"""Begins the note of a realtime command planned without its candidate set, which was not
+ready within the planner's ``candidate_wait`` (counted by ``darc up``'s report)."""
+
+
 class CandidateSet(NamedTuple):
     """theta : (K', 8) candidates (K' <= K; never empty), pose_error : (K',) max-abs pose error
     of each against f(theta0), fallback : True when no candidate survived and the set holds

@@ -29,6 +29,8 @@ SUMMARY_FIELDS: dict[str, str] = {
     "exceeded_steps": "darc run: plans whose command exceeds the joint limits; darc up: null",
     "missed_steps": "steps without a fresh command (realtime) or timed out (lockstep); darc run: 0",
     "degraded_steps": "steps whose command was marked degraded (no sampler or predictor); darc run: 0",
+    "late_candidate_steps": "darc up realtime: commands planned on the current configuration because the candidate "
+                            "set was late (the planner's candidate_wait); else 0",
     "plan_p50_ms": "the planner's time per step, median (ms)",
     "plan_p99_ms": "the planner's time per step, 99th percentile (ms)",
     "latency_p50_ms": "darc up: state published -> command received, median (ms); darc run: null",

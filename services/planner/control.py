@@ -8,11 +8,12 @@ import logging
 import threading
 import time
 from concurrent.futures import Future
+from concurrent.futures import TimeoutError as FutureTimeout
 from typing import TYPE_CHECKING, Callable, NamedTuple
 
 import numpy as np
 
-from services.domain.candidates import CandidateSet
+from services.domain.candidates import LATE_CANDIDATES, CandidateSet
 from services.domain.errors import DarcValueError, Rejected
 from services.domain.robot import NPOSE, wrap_angle
 from services.domain.steps import NEW_EPISODE_GAP, STEP_WINDOW, EpisodeClock
@@ -268,6 +269,12 @@ class ControlStep:
     when there is none: one lost sample, or a forecast a moment behind its state, never stalls
     the loop.
 
+    ``candidate_wait`` (s; None: as long as the draw takes, lockstep): how long after the
+    state's arrival the step waits for its candidate set. Past it the step plans on the current
+    configuration (and a pose transition under way) alone, with :data:`LATE_CANDIDATES` in its
+    note and :attr:`late` counted: in realtime a slow draw costs one step's pose choice, never
+    its deadline (the draw keeps running; the next step's speculative draw starts on time).
+
     States, forecasts and human poses are taken only inside the step window of the current
     episode step, the newest of the human poses and states taken
     (:class:`~services.domain.steps.EpisodeClock`, ``window`` W steps): a state more than W
@@ -282,7 +289,8 @@ class ControlStep:
                  health: SourceHealth | None = None, forecast_timeout: float = 2.0,
                  publish_candidates: bool = False, predictor_alive: threading.Event | None = None,
                  stopping: Callable[[], bool] = lambda: False, new_episode_gap: float = NEW_EPISODE_GAP,
-                 window: int = STEP_WINDOW, clock: Callable[[], float] = time.monotonic, forecast: str = "exact"):
+                 window: int = STEP_WINDOW, clock: Callable[[], float] = time.monotonic, forecast: str = "exact",
+                 candidate_wait: float | None = None):
         if forecast not in FORECAST_POLICIES:
             raise DarcValueError(f"forecast: expected one of {list(FORECAST_POLICIES)} but found {forecast!r}")
         self.forecast = forecast
@@ -293,6 +301,7 @@ class ControlStep:
         self.forecast_timeout, self.publish_candidates = forecast_timeout, publish_candidates
         self.predictor_alive, self.stopping = predictor_alive, stopping
         self.clock = clock
+        self.candidate_wait, self.late = candidate_wait, 0
         self._last: tuple[int, float] | None = None  # (step, clock time) of the last state planned
         self._episode = 0  # the episode _last belongs to
 
@@ -345,6 +354,8 @@ class ControlStep:
         if res.fallback and self.health.failing("sampler"):
             notes.append(res.note)
             reasons["sampler"] = res.note
+        elif res.fallback and res.note.startswith(LATE_CANDIDATES):  # slow, not failing: not degraded
+            notes.append(res.note)
         ms = {name: v * 1e3 for name, v in res.timings.items()} | (timings or {})
         cmd = {"step": k, "t": state["t"], "u": res.u, "theta_bar": res.theta_bar,
                "J_star": float(res.J_star[res.index]), "method": self.planner.config.method,
@@ -387,10 +398,27 @@ class ControlStep:
         fc = wait(k, self.forecast_timeout, self.stopping, self.predictor_alive)
         t1 = time.perf_counter()
         human = self.inputs.human_poses()
-        cs = fut.result() if fut is not None else None
+        cs = self._candidates(fut, state, t0)
         t2 = time.perf_counter()
         waits = {"wait_forecast": (t1 - t0) * 1e3, "wait_candidates": (t2 - t1) * 1e3, **queue}
         return self.decide(state, fc, human, cs, waits)
+
+    def _candidates(self, fut: Future | None, state: dict, t0: float) -> CandidateSet | None:
+        """The step's candidate set from ``fut``, waiting at most ``candidate_wait`` after the
+        state's arrival (``_t_recv``, else ``t0``); a late set: the current configuration alone."""
+        if fut is None or self.candidate_wait is None:
+            return fut.result() if fut is not None else None
+        since = time.monotonic() - state["_t_recv"] if "_t_recv" in state else time.perf_counter() - t0
+        try:
+            cs = fut.result(timeout=max(0.0, self.candidate_wait - since))
+            why = "the speculative set missed, no draw in realtime"
+        except FutureTimeout:
+            cs, why = None, f"not ready {self.candidate_wait * 1e3:.1f} ms after the state"
+        if cs is not None:
+            return cs
+        self.late += 1
+        theta0 = theta0_of(state)
+        return CandidateSet(theta0[None].copy(), np.zeros(1), True, f"{LATE_CANDIDATES} ({why}): current configuration only")
 
     def _draw(self, k: int, theta0: np.ndarray) -> Future | None:
         """Step k's candidate draw (None when it has none): from ``prefetch``, or now."""

@@ -19,6 +19,7 @@ import numpy as np
 
 from proto.schema import ProtoError
 from services.domain.errors import DarcValueError
+from services.runtime.affinity import demote_this_thread
 from services.domain.robot import NPOSE, NTHETA, THETA_NAMES, FetchModel, wrap_angle
 from services.planner.core import VARIANT_FIELDS, Planner, PlannerConfig, candidate_seed, get_method
 from services.domain.cost import CostWeights
@@ -236,7 +237,8 @@ class PlanPool:
             raise DarcValueError(f"workers: expected >= 1 but found {size}")
         self.kind, self.size, self.base, self.generator = kind, size, base, generator
         self.max_horizon = max_horizon
-        self._ex = ProcessPoolExecutor(max_workers=size) if kind == "process" else None
+        # worker processes run plan queries, off the control path: normal policy even in a real-time planner
+        self._ex = ProcessPoolExecutor(max_workers=size, initializer=demote_this_thread) if kind == "process" else None
         self._slots = threading.Semaphore(size)
 
     def warm_up(self) -> float:

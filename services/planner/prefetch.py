@@ -26,10 +26,20 @@ class CandidatePrefetch:
     """planner : a :class:`~services.planner.core.Planner` (its ``wants_candidates`` and
     ``candidate_set``). model : the robot (for ``integrate``). dt : the plant's step (s).
     speculate : predict step k+1's configuration after step k's command (off: draw at state
-    time only). workers : draw threads (2: a miss never queues behind a speculative draw)."""
+    time only). workers : draw threads (2: a miss never queues behind a speculative draw).
+    tolerance : largest max-abs difference (rad) between a state's theta0 and the predicted one
+    at which the speculative set is still used (0: exact match only, the reproducible default;
+    realtime on a plant that does not follow commands exactly, e.g. the physics plant's servo
+    lag of ~2e-3 rad per step, may accept a set drawn for a configuration that close; its
+    candidates then sit up to J*tolerance off f(theta0), and the darc variant's transition
+    refines each pose step onto f(theta0)). draw_on_miss : on a miss, draw for the actual
+    theta0 (lockstep); off (realtime), a miss plans without a draw, so the sampler is never on
+    the control path."""
 
-    def __init__(self, planner, model: FetchModel, dt: float, speculate: bool = True, workers: int = 2):
+    def __init__(self, planner, model: FetchModel, dt: float, speculate: bool = True, workers: int = 2,
+                 tolerance: float = 0.0, draw_on_miss: bool = True):
         self.planner, self.model, self.dt, self.enabled = planner, model, dt, speculate
+        self.tolerance, self.draw_on_miss = tolerance, draw_on_miss
         self._ex = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="planner-candidates")
         self._lock = threading.Lock()
         self._spec: tuple[int, np.ndarray, Future] | None = None
@@ -38,17 +48,27 @@ class CandidatePrefetch:
 
     def for_state(self, k: int, theta0: np.ndarray) -> Future | None:
         """The future of step k's candidate set for ``theta0`` (8,), or None when step k plans
-        without a candidate draw (NPO methods, pPO off-steps)."""
+        without a candidate draw (NPO methods, pPO off-steps); a future of None on a miss
+        without ``draw_on_miss``."""
         with self._lock:
             spec, self._spec = self._spec, None
         if not self.planner.wants_candidates(k):
             return None
-        if spec is not None and spec[0] == k and np.array_equal(spec[1], theta0):
+        if spec is not None and spec[0] == k and self._close(spec[1], theta0):
             self.hits += 1
             return spec[2]
         if spec is not None:
             self.misses += 1
+        if not self.draw_on_miss:
+            fut: Future = Future()
+            fut.set_result(None)  # a miss without a draw: the step plans without candidates
+            return fut
         return self._ex.submit(self.planner.candidate_set, theta0.copy(), k)
+
+    def _close(self, predicted: np.ndarray, theta0: np.ndarray) -> bool:
+        if self.tolerance == 0.0:
+            return bool(np.array_equal(predicted, theta0))
+        return bool(np.max(np.abs(predicted - theta0)) <= self.tolerance)
 
     def after_command(self, k: int, theta0: np.ndarray, u: np.ndarray) -> None:
         """Step k's command ``u`` (9,) is out: start step k+1's draw for the predicted theta0."""

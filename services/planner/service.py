@@ -32,6 +32,7 @@ from proto import keys
 from services.runtime.config import add_service_args, config_from_args, service_parser, setup_logging
 from services.domain.robot import FetchModel
 from services.runtime.service import QueryFailed, Service
+from services.runtime.affinity import SchedFields, add_sched_args
 from services.runtime.transport import TransportConfig, add_transport_args, transport_from_args
 from services.domain.candidates import CandidateSet
 from services.planner.control import FORECAST_POLICIES, ControlStep, SourceHealth
@@ -44,7 +45,7 @@ log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
-class PlannerServiceConfig:
+class PlannerServiceConfig(SchedFields):
     """robot : key prefix. seed : episode seed (candidate draws). Planner settings as
     :class:`~services.planner.core.PlannerConfig`. sampler_timeout, forecast_timeout : seconds
     to wait for a sampler reply and for the forecast of the current step. pool, workers : the
@@ -58,7 +59,14 @@ class PlannerServiceConfig:
     clock, lockstep or realtime. forecast : exact (wait for the forecast of the state's own
     step), newest (plan at once on the newest forecast that covers it, shifted; wait only when
     there is none) or auto (the default: exact in lockstep, newest in realtime; see
-    :class:`~services.planner.control.ControlStep`)."""
+    :class:`~services.planner.control.ControlStep`). candidate_wait : seconds after a state's
+    arrival that its step waits for its candidate set before it plans on the current
+    configuration alone (0: as long as the draw takes; ``darc up`` sets a quarter of the
+    period in realtime); with it and ``speculate`` in realtime, a speculative miss plans at once
+    without a draw (the sampler is off the control path). speculate_tol : the largest difference
+    (rad) from the predicted configuration at which the speculative set is used (0: exact;
+    see planner/prefetch.py). rt_priority, nice, cpus, switch_interval : the process's scheduling
+    (:class:`~services.runtime.affinity.Scheduling`)."""
 
     robot: str = "fetch"
     seed: int = 0
@@ -88,8 +96,11 @@ class PlannerServiceConfig:
     step_window: int = STEP_WINDOW
     clock: str = "lockstep"
     forecast: str = "auto"
+    candidate_wait: float = 0.0
+    speculate_tol: float = 0.0
 
     def __post_init__(self):
+        super().__post_init__()
         if self.clock not in ("lockstep", "realtime"):
             raise ValueError(f"clock: expected 'lockstep' or 'realtime' but found {self.clock!r}")
         if self.forecast not in ("auto",) + FORECAST_POLICIES:
@@ -101,6 +112,10 @@ class PlannerServiceConfig:
                 raise ValueError(f"{name}: expected an integer >= 1 but found {v!r}")
         if self.H > self.max_horizon:
             raise ValueError(f"H: expected at most max_horizon = {self.max_horizon} but found {self.H}")
+        for name, unit in (("candidate_wait", "seconds"), ("speculate_tol", "radians")):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and 0 <= v < float("inf")):
+                raise ValueError(f"{name}: expected a finite number of {unit} >= 0 but found {v!r}")
         for name in ("sampler_timeout", "forecast_timeout"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0 < v < float("inf")):
@@ -172,15 +187,18 @@ def serve(cfg: PlannerServiceConfig, transport: TransportConfig, ready: threadin
     model = FetchModel()
     pc = cfg.planner()
     health = SourceHealth()
-    with Service("planner", cfg.robot, transport) as svc:
+    with Service("planner", cfg.robot, transport, sched=cfg.scheduling()) as svc:
         svc.install_signal_handlers()
         gen = RemoteGenerator(svc, cfg.robot, cfg.sampler_timeout, alive=svc.watch_alive("sampler"),
                               report=functools.partial(health.report, "sampler"))
         planner = Planner(pc, model=model, generator=gen, seed=cfg.seed)
-        prefetch = CandidatePrefetch(planner, model, cfg.dt, speculate=cfg.speculate)
+        realtime = cfg.clock == "realtime"
+        prefetch = CandidatePrefetch(planner, model, cfg.dt, speculate=cfg.speculate, tolerance=cfg.speculate_tol,
+                                     draw_on_miss=not (realtime and cfg.speculate and cfg.candidate_wait))
         core = ControlStep(planner, prefetch, health=health, forecast_timeout=cfg.forecast_timeout,
                            publish_candidates=cfg.publish_candidates, predictor_alive=svc.watch_alive("predictor"),
-                           stopping=lambda: svc.stopping, window=cfg.step_window, forecast=cfg.forecast_policy())
+                           stopping=lambda: svc.stopping, window=cfg.step_window, forecast=cfg.forecast_policy(),
+                           candidate_wait=cfg.candidate_wait or None)
         svc.status = core.status
         put_cmd = TimedPut(svc.publisher(keys.command(cfg.robot), "command"))
         pool = PlanPool(cfg.pool, cfg.workers, pc, generator=gen, max_horizon=cfg.max_horizon)
@@ -196,7 +214,7 @@ def serve(cfg: PlannerServiceConfig, transport: TransportConfig, ready: threadin
         svc.subscribe(keys.forecast(cfg.robot), "forecast", core.on_forecast, inline=True)
         svc.subscribe(keys.human(cfg.robot), "human_pose", core.on_human, inline=True)
         svc.subscribe(keys.state(cfg.robot), "robot_state", on_state, latest_only=True)  # plan on the newest state
-        svc.queryable(keys.plan(cfg.robot), "plan_request", on_plan, workers=max(1, cfg.workers))
+        svc.queryable(keys.plan(cfg.robot), "plan_request", on_plan, workers=max(1, cfg.workers), demote=True)
         log.info("plan pool warmed up in %.2f s", pool.warm_up())
         warm_plan(planner, model)  # the control path's Planner too
         if ready is not None:
@@ -204,7 +222,7 @@ def serve(cfg: PlannerServiceConfig, transport: TransportConfig, ready: threadin
         svc.run()
         pool.close()
         prefetch.close()
-        log.info("candidate speculation: %s", prefetch.stats())
+        log.info("candidate speculation: %s; late candidate sets: %d", prefetch.stats(), core.late)
 
 
 def add_args(p: argparse.ArgumentParser) -> None:
@@ -235,6 +253,7 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--forecast", choices=("auto",) + FORECAST_POLICIES,
                    help="exact: wait for the state's own forecast; newest: the newest that covers it, shifted; "
                         "auto (default): exact in lockstep, newest in realtime")
+    add_sched_args(p)
     add_transport_args(p)
 
 

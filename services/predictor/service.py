@@ -21,6 +21,7 @@ from proto import keys
 from services.runtime.config import add_service_args, config_from_args, service_parser, setup_logging
 from services.domain.robot import FetchModel
 from services.runtime.service import Service
+from services.runtime.affinity import SchedFields, add_sched_args
 from services.runtime.transport import TransportConfig, add_transport_args, transport_from_args
 from services.domain import cost, human
 from services.domain.errors import Rejected
@@ -33,7 +34,7 @@ log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
-class PredictorConfig:
+class PredictorConfig(SchedFields):
     """robot : key prefix. backend : lstm, nominal, constant_velocity or hold. scenario, steps,
     alpha, dt : the known path for ``nominal`` (the same as the simulator's). horizon : poses
     per forecast for ``nominal`` (the LSTM always gives 6). history : poses kept. step_window :
@@ -51,6 +52,7 @@ class PredictorConfig:
     step_window: int = STEP_WINDOW
 
     def __post_init__(self):
+        super().__post_init__()
         if self.backend not in BACKENDS:
             raise ValueError(f"backend: expected one of {list(BACKENDS)} but found {self.backend!r}")
         if self.scenario not in SCENARIOS:
@@ -73,7 +75,7 @@ def serve(cfg: PredictorConfig, transport: TransportConfig) -> None:
     predictor = build_predictor(cfg)
     hist: deque = deque(maxlen=cfg.history)
     episode = EpisodeClock(cfg.dt, cfg.step_window)
-    with Service("predictor", cfg.robot, transport) as svc:
+    with Service("predictor", cfg.robot, transport, sched=cfg.scheduling()) as svc:
         put = svc.publisher(keys.forecast(cfg.robot), "forecast")
 
         last: list[dict] = []  # the last forecast published, for a resent step
@@ -106,6 +108,7 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", choices=SCENARIOS, help="the known path of 'nominal' (the simulator's scenario)")
     p.add_argument("--steps", type=int, help="episode length of the known path (the simulator's steps)")
     p.add_argument("--horizon", type=int, help="poses per forecast for 'nominal' (the LSTM always gives 6)")
+    add_sched_args(p)
     add_transport_args(p)
 
 

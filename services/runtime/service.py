@@ -35,8 +35,9 @@ from typing import Callable
 import zenoh
 
 from proto import codec, keys
-from proto.schema import SCHEMA_VERSION, ProtoError
+from proto.schema import MAX_STR, SCHEMA_VERSION, ProtoError
 from services.domain.errors import Rejected
+from services.runtime.affinity import Scheduling, apply_scheduling, demote_this_thread
 from services.runtime.transport import TransportConfig
 
 VERSION = "0.1.0"
@@ -94,8 +95,11 @@ def _size(payload) -> int:
 class Service:
     """One service process's Zenoh presence. See the module docstring."""
 
-    def __init__(self, name: str, robot: str, transport: TransportConfig, version: str = VERSION):
+    def __init__(self, name: str, robot: str, transport: TransportConfig, version: str = VERSION,
+                 sched: Scheduling | None = None):
         self.name = name
+        # before the session opens: Zenoh's runtime threads and ours inherit the policy
+        self.sched = apply_scheduling(sched) if sched is not None and not sched.default else None
         self.robot = keys.check_robot(robot)
         self.version = version
         self.t0 = time.monotonic()
@@ -117,6 +121,8 @@ class Service:
         self._token = None
         self._decls.append(self.session.declare_queryable(keys.health(robot, name), self._on_health))
         log.info("%s up (robot %s, zid %s)", name, robot, self.session.zid())
+        if self.sched is not None:
+            (log.warning if self.sched.refused else log.info)("%s scheduling: %s", name, self.sched.summary)
 
     # ------------------------------------------------------------------ bookkeeping
     def reject(self, reason: str, error: str) -> None:
@@ -142,6 +148,8 @@ class Service:
     def health(self) -> dict:
         reason = self.status() if self.status is not None else self.degraded_reason
         extra = {"counters": dict(self.counters())} if self.counters is not None else {}
+        if self.sched is not None:
+            extra["scheduling"] = self.sched.summary[:MAX_STR]
         with self._lock:
             return {
                 "v": SCHEMA_VERSION, "kind": "health", "service": self.name, "version": self.version,
@@ -276,12 +284,14 @@ class Service:
         self._decls.append(self.session.declare_subscriber(key, on_sample))
 
     def queryable(self, key: str, kind: str, handler: Callable[[dict], tuple[str, dict]],
-                  workers: int = 1, maxsize: int = 1024, max_bytes: int = QUERY_BYTES) -> None:
+                  workers: int = 1, maxsize: int = 1024, max_bytes: int = QUERY_BYTES, demote: bool = False) -> None:
         """Answer queries on ``key``: decode the payload as ``kind`` (msgpack, or JSON when the
         query's encoding says so), call ``handler(msg) -> (reply_kind, reply_fields)`` and reply
         in the same encoding. Any defect gets an ``error`` reply, counted by reason; so does a
         payload over ``proto.codec.MAX_BYTES`` (``too_large``, before it is queued) and a query
-        that finds ``maxsize`` queries or ``max_bytes`` of payload already waiting (``overflow``)."""
+        that finds ``maxsize`` queries or ``max_bytes`` of payload already waiting (``overflow``).
+        ``demote``: the workers run under the normal policy in a real-time service (queries off
+        the control path must not take its CPU)."""
         q: queue.Queue = queue.Queue(maxsize=maxsize)
         budget = _Budget(max_bytes)
 
@@ -328,6 +338,8 @@ class Service:
             query.drop()
 
         def worker() -> None:
+            if demote:
+                demote_this_thread()
             while not self._stop.is_set():
                 try:
                     query, n = q.get(timeout=0.1)

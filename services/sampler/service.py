@@ -19,6 +19,7 @@ from proto.schema import MAX_ROWS, ProtoError
 from services.runtime.config import add_service_args, config_from_args, service_parser, setup_logging
 from services.domain.robot import FetchModel
 from services.runtime.service import Service
+from services.runtime.affinity import SchedFields, add_sched_args
 from services.runtime.transport import TransportConfig, add_transport_args, transport_from_args
 from services.sampler.generators import GENERATORS, make_generator
 from services.domain.scenario import THETA_GIVEN
@@ -27,7 +28,7 @@ log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
-class SamplerConfig:
+class SamplerConfig(SchedFields):
     """robot : key prefix. generator : 'cvae' (refined onto the exact pose), 'cvae-raw' or
     'nullspace'. k : default candidates per request. workers : queryable threads."""
 
@@ -37,6 +38,7 @@ class SamplerConfig:
     workers: int = 1
 
     def __post_init__(self):
+        super().__post_init__()
         if self.generator not in GENERATORS:
             raise ValueError(f"generator: expected one of {list(GENERATORS)} but found {self.generator!r}")
 
@@ -44,7 +46,7 @@ class SamplerConfig:
 def serve(cfg: SamplerConfig, transport: TransportConfig) -> None:
     model = FetchModel()
     gen = make_generator(cfg.generator, model)
-    with Service("sampler", cfg.robot, transport) as svc:
+    with Service("sampler", cfg.robot, transport, sched=cfg.scheduling()) as svc:
 
         def on_request(msg: dict):
             t0 = time.perf_counter()
@@ -71,6 +73,7 @@ def add_args(p: argparse.ArgumentParser) -> None:
                    help="candidates: cvae (refined onto the exact pose, default), cvae-raw (the paper's filter) or nullspace")
     p.add_argument("--k", type=int, help="default candidates per request (default 20)")
     p.add_argument("--workers", type=int, help="queryable worker threads (default 1)")
+    add_sched_args(p)
     add_transport_args(p)
 
 

@@ -24,6 +24,7 @@ from proto import keys
 from services.runtime.config import add_service_args, config_from_args, service_parser, setup_logging
 from services.domain.robot import FetchModel
 from services.runtime.service import Service
+from services.runtime.affinity import SchedFields, add_sched_args
 from services.runtime.transport import TransportConfig, add_transport_args, transport_from_args
 from services.domain import cost, human
 from services.domain.scenario import SCENARIOS, THETA_GIVEN
@@ -36,7 +37,7 @@ log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
-class SimulatorConfig:
+class SimulatorConfig(SchedFields):
     """robot : key prefix. scenario, steps, seed, eta : the episode. clock : lockstep or
     realtime; rate_hz : realtime rate (default 1/dt); cmd_timeout : lockstep wait (s).
     plant : physics (pybullet dynamics: motors, wheels, gravity, contacts; the default) or
@@ -78,6 +79,7 @@ class SimulatorConfig:
     max_missed: float = MAX_MISSED
 
     def __post_init__(self):
+        super().__post_init__()
         if not (isinstance(self.max_missed, (int, float)) and 0 <= self.max_missed <= 1):
             raise ValueError(f"max_missed: expected a fraction of the steps in [0, 1] but found {self.max_missed!r}")
         if isinstance(self.step_window, bool) or not isinstance(self.step_window, int) or self.step_window < 0:
@@ -160,7 +162,7 @@ def serve(cfg: SimulatorConfig, transport: TransportConfig) -> dict | None:
     sim = Simulation(cfg.episode(), model, plant)
     period = 1.0 / (cfg.rate_hz or 1.0 / cfg.dt)
     loop = EpisodeLoop(sim, cfg.clock, period, cfg.cmd_timeout, window=cfg.step_window)
-    with Service("simulator", cfg.robot, transport) as svc:
+    with Service("simulator", cfg.robot, transport, sched=cfg.scheduling()) as svc:
         svc.install_signal_handlers()
         svc.status = loop.status
         contacts = getattr(plant, "contacts", None)
@@ -224,6 +226,7 @@ def add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trace", help="write per-step arrays to this .npz")
     p.add_argument("--max-missed", dest="max_missed", type=float,
                    help=f"fail (exit 3) when more than this fraction of the steps is missed (default {MAX_MISSED:g})")
+    add_sched_args(p)
     add_transport_args(p)
 
 
