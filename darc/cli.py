@@ -277,7 +277,7 @@ def _bench_loop(args) -> int:
 
     res = bench_loop(rate=args.rate, seconds=args.seconds, method=args.method, base_port=args.base_port,
                      generator=args.generator, backend=args.backend, speculate=not args.no_speculate, plant=args.plant,
-                     load=args.load, rt_priority=args.rt_priority, nice=args.nice, cpus=args.cpus,
+                     load=args.load, config=args.config, rt_priority=args.rt_priority, nice=args.nice, cpus=args.cpus,
                      switch_interval=args.switch_interval)
     print(json.dumps(res) if args.json else
           f"{res['rate_hz']:g} Hz, {res['steps']} steps, load {res['load']}: missed {res['missed']}, state->command "
@@ -353,6 +353,7 @@ def add_bench_args(b: argparse.ArgumentParser) -> None:
     lo.add_argument("--base-port", type=int, default=7450, help="mesh base port (default 7450)")
     lo.add_argument("--load", type=int, default=0, metavar="N",
                     help="N busy-loop processes at normal priority beside the services for the whole run (default 0)")
+    lo.add_argument("--config", default=None, metavar="FILE", help="a darc up --config file for the services")
     add_sched_args(lo)
     lo.set_defaults(func=_bench_loop)
     ld = sub.add_parser("plan-load", help="concurrent clients querying the plan queryable at a fixed total rate")

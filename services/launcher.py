@@ -93,6 +93,19 @@ def started_services(a: argparse.Namespace) -> tuple[str, ...]:
     return viz + ("sampler", "predictor", "planner") + plant
 
 
+BLAS_THREADS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+"""One BLAS thread per service unless the user set otherwise: a service answers one message at a
+time, and a BLAS pool spinning beside it (the sampler's 200-sample decoder crosses OpenBLAS's
+threading threshold) only takes the other services' CPU."""
+
+
+def service_env() -> dict:
+    env = dict(os.environ)
+    for k in BLAS_THREADS:
+        env.setdefault(k, "1")
+    return env
+
+
 def check_ports(base_port: int, names) -> None:
     """Every listening port of the mesh free on loopback, or a ConfigError that says which."""
     for name in (*names, "launcher"):
@@ -133,7 +146,7 @@ class Launcher:
         err = None if self.a.verbose else open(self.logdir / f"{name}.log", "w")
         log.info("starting %s: %s", name, " ".join(cmd))
         p = subprocess.Popen(cmd, stdout=err or None, stderr=subprocess.STDOUT if err else None,
-                             start_new_session=True)
+                             start_new_session=True, env=service_env())
         self.procs[name] = p
         return p
 
@@ -173,11 +186,12 @@ def up_namespace(**kw) -> argparse.Namespace:
 
 def bench_loop(rate: float = 100.0, seconds: float = 60.0, method: str = "PO-HU", base_port: int = 7450,
                generator: str = "nullspace", backend: str = "nominal", speculate: bool = True,
-               plant: str = "physics", load: int = 0, **sched) -> dict:
+               plant: str = "physics", load: int = 0, config: str | None = None, **sched) -> dict:
     """All services as processes, realtime simulator at ``rate``: state published -> command
     received latency and missed steps (``darc bench loop``). ``load`` busy processes at normal
     priority run beside them for the whole run; ``sched``: the control path's ``rt_priority``,
-    ``nice``, ``cpus``, ``switch_interval`` (as ``darc up``)."""
+    ``nice``, ``cpus``, ``switch_interval`` (as ``darc up``); ``config``: a ``darc up --config``
+    file (e.g. ``[planner] candidate_wait = 0.0`` to measure one setting against its default)."""
     import contextlib
     import io
 
@@ -187,14 +201,15 @@ def bench_loop(rate: float = 100.0, seconds: float = 60.0, method: str = "PO-HU"
     a = up_namespace(clock="realtime", rate=rate, steps=steps, method=method, base_port=base_port, json=True,
                      max_missed=1.0,  # the bench measures missed steps: it does not fail on them
                      generator=generator, backend=backend, speculate=speculate, plant=plant, timeout=seconds * 3 + 120,
-                     **{k: v for k, v in sched.items() if v not in (None, False)})
+                     config=config,
+                     **{k: v for k, v in sched.items() if v is not None and v is not False})
     buf = io.StringIO()
     with busy_load(load, seconds * 3 + 180), contextlib.redirect_stdout(buf):
         code = run(a)
     load_avg = os.getloadavg()[0]
     head = {"rate_hz": rate, "load": load, "loadavg_1min": round(load_avg, 2), "plant": plant, "method": method,
             "generator": generator, "backend": backend, "speculate": speculate,
-            "sched": {k: v for k, v in sched.items() if v not in (None, False)}}
+            "sched": {k: v for k, v in sched.items() if v is not None and v is not False}, "config": config}
     if code != 0:
         return {**head, "steps": 0, "missed": steps, "p50_ms": float("nan"), "p99_ms": float("nan"),
                 "ok": False, "error": f"darc up exited {code}"}

@@ -14,7 +14,9 @@ One path, in this order (later wins):
    waits for the sampler and the forecast as long as it takes (30 s), in realtime for the forecast
    at most half the control period, for a (speculative) draw one period, and for a step's
    candidate set a quarter of it, taking a speculative set
-   drawn within SPECULATE_TOL of the state's configuration; the planner puts its
+   drawn within SPECULATE_TOL of the state's configuration, and the control path (simulator or
+   bridge, planner; the sampler and predictor one below) runs under SCHED_FIFO at
+   REALTIME_PRIORITY where the OS permits it; the planner puts its
    candidates in commands when a viewer records; the simulator waits for every started service.
 
 The resolved tables are written to one TOML file that every service is started with
@@ -79,6 +81,12 @@ LOCKSTEP_WAIT_S = 30.0
 the result); realtime keeps the planner's own short waits and degrades instead."""
 
 
+REALTIME_PRIORITY = 10
+"""SCHED_FIFO priority in realtime of the services on the state -> command path (simulator or
+bridge, planner); the sampler and the predictor, which feed it off that path (speculative
+draws, the newest forecast), run one below, so a state preempts a draw. ``--rt-priority N``
+sets N for all of them, ``--rt-priority 0`` the normal policy; where the OS refuses SCHED_FIFO a
+service runs as before and says so in its log and health."""
 CANDIDATE_WAIT = 0.25
 """In realtime, the fraction of the control period a step waits for its candidate set."""
 SPECULATE_TOL = 5e-3
@@ -163,6 +171,9 @@ def _derive(t: _Tables, a: argparse.Namespace) -> None:
             t.set("planner", field, period / 2, "--clock realtime: half the control period")
     if period and not lockstep and "planner" in t.services and not t.is_set("planner", "candidate_wait"):
         t.set("planner", "candidate_wait", period * CANDIDATE_WAIT, "--clock realtime: a quarter of the control period")
+    for s in (s for s in CONTROL_PATH if s in t.services and not lockstep and not t.is_set(s, "rt_priority")):
+        prio = REALTIME_PRIORITY if s in ("simulator", "bridge", "planner") else REALTIME_PRIORITY - 1
+        t.set(s, "rt_priority", prio, "--clock realtime: SCHED_FIFO where permitted (docs/REALTIME.md)")
     if not lockstep and "planner" in t.services and not t.is_set("planner", "speculate_tol"):
         t.set("planner", "speculate_tol", SPECULATE_TOL, "--clock realtime: a plant's servo lag")
     if "viz" in t.services and not t.is_set("planner", "publish_candidates"):

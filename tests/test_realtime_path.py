@@ -214,6 +214,9 @@ def test_darc_up_derives_the_candidate_budget_in_realtime_only_and_schedules_the
     assert rt["planner"]["candidate_wait"] == pytest.approx(0.0025) and rt["planner"]["speculate_tol"] == 5e-3
     for s in ("simulator", "planner", "sampler", "predictor"):
         assert rt[s]["rt_priority"] == 40 and rt[s]["cpus"] == [0], s
+    rt0 = resolved("--clock", "realtime")
+    assert [rt0[s]["rt_priority"] for s in ("simulator", "planner", "sampler", "predictor")] == [10, 10, 9, 9]
+    assert resolved("--clock", "realtime", "--rt-priority", "0")["planner"]["rt_priority"] == 0
     ls = resolved()
     assert ls["planner"]["candidate_wait"] == 0.0 and ls["planner"]["speculate_tol"] == 0.0
     assert all(ls[s]["rt_priority"] == 0 for s in ("simulator", "planner", "sampler", "predictor"))
@@ -245,3 +248,13 @@ def test_busy_load_ends_by_itself_at_its_deadline():
     with pytest.raises(ValueError, match="load: expected a number of busy processes >= 0 but found -1"):
         with busy_load(-1, 1):
             pass
+
+
+def test_services_start_with_one_blas_thread_unless_the_user_set_it(monkeypatch):
+    from services.launcher import BLAS_THREADS, service_env
+
+    for k in BLAS_THREADS:
+        monkeypatch.delenv(k, raising=False)
+    assert all(service_env()[k] == "1" for k in BLAS_THREADS)
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "4")
+    assert service_env()["OPENBLAS_NUM_THREADS"] == "4"
