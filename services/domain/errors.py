@@ -29,11 +29,18 @@ def check_array(
         arr = np.array(value, dtype=float)  # a copy: callers may keep and mutate theirs
     except (TypeError, ValueError) as exc:
         raise DarcValueError(f"{name}: expected a numeric array but found {type(value).__name__} ({exc})") from None
-    exp = tuple(shape)
-    if arr.ndim != len(exp) or any(e is not None and e != f for e, f in zip(exp, arr.shape)):
+    found = arr.shape
+    ok = len(found) == len(shape)
+    if ok:
+        for e, f in zip(shape, found):
+            if e is not None and e != f:
+                ok = False
+                break
+    if not ok:
+        exp = tuple(shape)
         pretty = "(" + ", ".join("N" if e is None else str(e) for e in exp) + (",)" if len(exp) == 1 else ")")
         raise DarcValueError(f"{name}: expected shape {pretty} but found {arr.shape}")
-    if finite and not np.all(np.isfinite(arr)):
+    if finite and not np.isfinite(arr).all():  # the method, not np.all: no dispatch on a hot path
         idx = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
         raise DarcValueError(f"{name}: expected finite values but found {arr[idx]} at index {idx}")
     return arr

@@ -3,6 +3,7 @@ best-K + self-collision, optionally DLS refinement) on the paper's 'Given' confi
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -15,6 +16,7 @@ from services.domain.scenario import THETA_GIVEN
 
 def bench_sampler(samples=(100, 200), repeats: int = 300, k: int = 20) -> dict:
     pinned = pin_one_core()
+    load = list(os.getloadavg()) if hasattr(os, "getloadavg") else None  # at the start: a shared machine's timings need it
     model = FetchModel()
     theta0 = np.array(THETA_GIVEN)
     s0 = model.fk(theta0)
@@ -39,4 +41,4 @@ def bench_sampler(samples=(100, 200), repeats: int = 300, k: int = 20) -> dict:
                                 "p50_ms": round(float(np.median(ts) * 1e3), 4),
                                 "p99_ms": round(float(np.percentile(ts, 99) * 1e3), 4),
                                 "pose_rmse": float(np.sqrt(np.mean(e**2)))})
-    return {"results": results, "k": k, "repeats": repeats, "pinned_one_core": pinned}
+    return {"results": results, "k": k, "repeats": repeats, "pinned_one_core": pinned, "loadavg": load}

@@ -1,5 +1,10 @@
 """Self-collision of candidate configurations on our URDF's primitive shapes (Pinocchio +
-coal). Pairs of links joined by one joint touch by construction and are not checked."""
+coal). Pairs of links joined by one joint touch by construction and are not checked.
+
+A batch of configurations is checked in one Pinocchio call (``computeCollisionsInParallel`` on
+one thread, the same coal calls as a loop of ``computeCollisions``); the narrow phase of the 48
+pairs (about 4-8 us per configuration) is what is left of the cost.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +12,28 @@ import numpy as np
 import pinocchio as pin
 
 from services.domain.robot import FetchModel
+
+
+class ThetaToQ:
+    """``FetchModel.theta_to_q`` with one numpy call per joint kind (no loop over joints):
+    ``ThetaToQ(model)(theta (N, 8)) -> q (N, nq)``, equal to it bit for bit (tested)."""
+
+    def __init__(self, model: FetchModel):
+        m = model.model
+        nq = np.array([m.joints[j].nq for j in range(1, m.njoints)])
+        iq = np.array([m.joints[j].idx_q for j in range(1, m.njoints)])
+        self.nq = m.nq
+        self.th1, self.q1 = np.flatnonzero(nq == 1), iq[nq == 1]
+        self.th2, self.q2 = np.flatnonzero(nq == 2), iq[nq == 2]
+        self.q2s = self.q2 + 1
+
+    def __call__(self, theta: np.ndarray) -> np.ndarray:
+        q = np.empty((theta.shape[0], self.nq))
+        q[:, self.q1] = theta[:, self.th1]
+        c = theta[:, self.th2]
+        q[:, self.q2] = np.cos(c)
+        q[:, self.q2s] = np.sin(c)
+        return q
 
 
 class SelfCollision:
@@ -32,8 +59,23 @@ class SelfCollision:
         self.gdata = pin.GeometryData(self.geom)
         self.pairs = [(self.geom.geometryObjects[cp.first].name, self.geom.geometryObjects[cp.second].name)
                       for cp in self.geom.collisionPairs]
+        # The batch path: one C++ call over all rows (same coal calls as the per-row loop).
+        self._pool = pin.GeometryPool(self.model, self.geom, 1)
+        self.theta_to_q = ThetaToQ(model)
+        if self.model.nq != model.model.nq:
+            raise RuntimeError(f"collision model: expected nq = {model.model.nq} but found {self.model.nq}")
 
     def colliding(self, theta: np.ndarray) -> np.ndarray:
+        """(N, 8) -> (N,) bool: any checked pair in collision, one batched Pinocchio call
+        (equal to :meth:`colliding_reference`, tested)."""
+        th = np.atleast_2d(np.asarray(theta, dtype=float))
+        if len(th) == 0:
+            return np.zeros(0, dtype=bool)
+        q = self.theta_to_q(th)
+        return np.asarray(pin.computeCollisionsInParallel(1, self._pool, q.T, True, False), dtype=bool)
+
+    def colliding_reference(self, theta: np.ndarray) -> np.ndarray:
+        """:meth:`colliding` as a Python loop of ``pin.computeCollisions`` per row (the reference)."""
         q = self.fm.theta_to_q(np.atleast_2d(theta))
         out = np.empty(len(q), dtype=bool)
         for n in range(len(q)):

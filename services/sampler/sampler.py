@@ -9,6 +9,13 @@ optionally refine them onto the exact pose with damped least squares.
 
 Continuous joints (phi and the roll joints, DESIGN decision 8) are wrapped into [-pi, pi] for
 the network and the offset is added back, so candidates stay next to the given ``theta0``.
+
+Speed (issue 17): a draw is a function of (theta0, K, seed) and stays so bit for bit. theta0
+is checked once on entry; after that the draw calls no input checks: ``f(theta0)`` runs the
+same Pinocchio calls as ``FetchModel.fk`` on the sampler's own data, the limit and pose filter
+and the score are one compiled pass (:func:`_filter`, same arithmetic in the same order as the
+numpy statements of :func:`filter_reference`), and the self-collision check is one batched
+Pinocchio call. tests/test_sampler_speed.py compares each against the plain code.
 """
 
 from __future__ import annotations
@@ -17,12 +24,15 @@ import math
 from pathlib import Path
 
 import numpy as np
+import pinocchio as pin
 import torch
+from numba import njit
 
 from services.domain.errors import DarcValueError, check_array
-from services.domain.robot import NTHETA, FetchModel, wrap_angle
-from services.domain.candidates import CandidateSet, dls_refine
-from services.domain.fastfk import FastFK
+from services.domain.robot import NTHETA, FetchModel, rpy_from_matrix, wrap_angle
+from services.domain.candidates import CandidateSet
+from services.domain.fastfk import FastDLS, FastFK, _fk
+from services.sampler.collision import SelfCollision, ThetaToQ
 from services.sampler.cvae import CVAE, load_model
 
 
@@ -61,6 +71,83 @@ class NumpyDecoder:
         return self.t_mean + self.t_std * out
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "cvae" / "cvae.pt"
+
+_PI = math.pi
+_TWO_PI = 2.0 * math.pi
+
+
+@njit(cache=True, nogil=True)
+def _filter(cand, s, theta0, bounded, lo, hi, mse_tol, Rs, ps, ax, Ree, pee,
+            th_out, err_out, score_out):  # pragma: no cover - compiled
+    """The limit and pose filter of :meth:`CVAESampler.generate` in one pass (the numpy
+    statements it replaces are in :func:`filter_reference`, equal to it bit for bit, tested).
+
+    cand (N, 8) -> rows kept into th_out (N, 8), err_out (N, 6), score_out (N,), in order;
+    returns (kept, dropped for limits or non-finite). Same arithmetic in the same order as
+    numpy: ``wrap_angle`` is ``(a + pi) mod 2 pi - pi`` with Python's float mod (numpy's
+    remainder), the 6-term sum is sequential and the 8-term sum is numpy's pairwise tree.
+    """
+    N = cand.shape[0]
+    f = np.empty((N, 6))
+    _fk(cand, Rs, ps, ax, Ree, pee, f)
+    d = np.empty(8)
+    n_lim = 0
+    n = 0
+    for i in range(N):
+        ok = True
+        for j in range(8):
+            x = cand[i, j]
+            if not np.isfinite(x) or (bounded[j] and not (x >= lo[j] and x <= hi[j])):
+                ok = False
+        if not ok:
+            n_lim += 1
+            continue
+        for j in range(6):
+            e = f[i, j] - s[j]
+            if j >= 3:
+                e = (e + _PI) % _TWO_PI - _PI
+                if e == -_PI:
+                    e = _PI
+            err_out[n, j] = e
+        sq = 0.0
+        for j in range(6):
+            sq += err_out[n, j] * err_out[n, j]
+        if not sq / 6.0 <= mse_tol:
+            continue
+        for j in range(8):
+            th_out[n, j] = cand[i, j]
+            d[j] = (cand[i, j] - theta0[j]) * (cand[i, j] - theta0[j])
+        score_out[n] = (((d[0] + d[1]) + (d[2] + d[3])) + ((d[4] + d[5]) + (d[6] + d[7]))) + sq
+        n += 1
+    return n, n_lim
+
+
+@njit(cache=True, nogil=True)
+def _within(th, bounded, lo, hi, out):  # pragma: no cover - compiled
+    """``FetchModel.within_limits`` (tol 0) of th (N, 8) into out (N,) bool."""
+    for i in range(th.shape[0]):
+        ok = True
+        for j in range(th.shape[1]):
+            if bounded[j] and not (th[i, j] >= lo[j] and th[i, j] <= hi[j]):
+                ok = False
+        out[i] = ok
+
+
+def filter_reference(sampler: "CVAESampler", cand: np.ndarray, s: np.ndarray, theta0: np.ndarray):
+    """The numpy statements :func:`_filter` replaces (the reference): returns
+    (cand (n, 8), err (n, 6), score (n,), n_lim)."""
+    ok = np.all(np.isfinite(cand), axis=1) & sampler.model.within_limits(cand)
+    n_lim = int(np.sum(~ok))
+    cand = cand[ok]
+    err = np.zeros((0, 6))
+    if len(cand):
+        err = sampler._fk(cand) - s
+        err[:, 3:] = wrap_angle(err[:, 3:])
+        mse = np.mean(err**2, axis=1)
+        keep = mse <= sampler.mse_tol
+        cand, err = cand[keep], err[keep]
+    score = np.sum((cand - theta0) ** 2, axis=1) + np.sum(err**2, axis=1)
+    return cand, err, score, n_lim
 
 
 def _reach(m: FetchModel) -> tuple[np.ndarray, float]:
@@ -119,11 +206,19 @@ class CVAESampler:
         self._centre, self._reach = _reach(self.model)
         self._cont = self.model.limits.continuous
         self._np_decoder = NumpyDecoder(self.net) if engine == "numpy" else None
-        from services.sampler.collision import SelfCollision
-
         self._collision = SelfCollision(self.model) if self_collision else None
         self.last_counts: dict = {}
         self._fk = FastFK(self.model) if engine == "numpy" else self.model.fk
+        lim = self.model.limits
+        self._bounded = ~lim.continuous
+        self._lo, self._hi = lim.lower.copy(), lim.upper.copy()
+        self._lo_tol, self._hi_tol = lim.lower - LIMIT_TOLERANCE, lim.upper + LIMIT_TOLERANCE
+        self._data = self.model.create_data()  # for f(theta0): the model's default data is the planner's
+        self._theta_to_q = ThetaToQ(self.model)
+        self._dls = FastDLS(self.model)
+        if engine == "numpy":
+            self._filter(np.zeros((1, NTHETA)), np.zeros(6), np.zeros(NTHETA))  # compile / load the caches now
+        self._within(np.zeros((1, NTHETA)))
 
     # ------------------------------------------------------------------ checks
     def _check(self, theta0, K):
@@ -134,23 +229,48 @@ class CVAESampler:
             raise DarcValueError(f"K: expected an integer >= 1 but found {K!r}")
         if self.n_samples < K:
             raise DarcValueError(f"n_samples: expected >= K = {K} but found {self.n_samples}")
-        lim = self.model.limits
-        b = ~lim.continuous
-        bad = np.where(b & ((theta0 < lim.lower - LIMIT_TOLERANCE) | (theta0 > lim.upper + LIMIT_TOLERANCE)))[0]
+        b = self._bounded
+        bad = np.where(b & ((theta0 < self._lo_tol) | (theta0 > self._hi_tol)))[0]
         if len(bad):
             i = int(bad[0])
-            raise DarcValueError(f"theta0: expected joint {i} within [{lim.lower[i]:.4g}, {lim.upper[i]:.4g}] "
+            raise DarcValueError(f"theta0: expected joint {i} within [{self._lo[i]:.4g}, {self._hi[i]:.4g}] "
                                  f"(+- {LIMIT_TOLERANCE} rad) but found {theta0[i]:.6g}")
-        theta0 = theta0.copy()  # a measured state a hair past a limit (sag, encoder) is drawn around the limit
-        theta0[b] = np.clip(theta0[b], lim.lower[b], lim.upper[b])
+        # check_array made a copy: a measured state a hair past a limit (sag, encoder) is drawn
+        # around the limit
+        theta0[b] = np.clip(theta0[b], self._lo[b], self._hi[b])
         return theta0, int(K)
+
+    def _filter(self, cand: np.ndarray, s: np.ndarray, theta0: np.ndarray):
+        """Compiled limit + pose filter and score (:func:`_filter`): (cand (n, 8), err (n, 6),
+        score (n,), n_lim)."""
+        cand = np.ascontiguousarray(cand, dtype=np.float64)
+        N = len(cand)
+        th, err, score = np.empty((N, NTHETA)), np.empty((N, 6)), np.empty(N)
+        fk = self._fk
+        n, n_lim = _filter(cand, s, theta0, self._bounded, self._lo, self._hi, self.mse_tol,
+                           fk.Rs, fk.ps, fk.ax, fk.Ree, fk.pee, th, err, score)
+        return th[:n], err[:n], score[:n], int(n_lim)
+
+    def _pose(self, theta0: np.ndarray) -> np.ndarray:
+        """``FetchModel.fk(theta0)`` (8,) -> (6,) on the sampler's own Pinocchio data, without
+        its input checks (theta0 is checked by :meth:`_check`); the same calls, equal bit for bit."""
+        m = self.model
+        q = self._theta_to_q(theta0[None])
+        pin.framesForwardKinematics(m.model, self._data, q[0])
+        M = self._data.oMf[m.ee_frame]
+        p = np.empty((1, 3))
+        Rot = np.empty((1, 3, 3))
+        p[0] = M.translation
+        Rot[0] = M.rotation
+        return np.concatenate([p, rpy_from_matrix(Rot)], axis=1)[0]
 
     def _check_pose(self, s: np.ndarray, phi: float) -> None:
         # Shoulder centre rotates with the heading about z.
         c, sn = math.cos(phi), math.sin(phi)
         ctr = np.array([c * self._centre[0] - sn * self._centre[1], sn * self._centre[0] + c * self._centre[1],
                         self._centre[2]])
-        d = float(np.linalg.norm(s[:3] - ctr))
+        x = s[:3] - ctr
+        d = math.sqrt(x.dot(x))  # np.linalg.norm(x) of a vector, without its dispatch: equal bit for bit
         if d > self._reach + 1e-9:
             raise DarcValueError(
                 f"s_target: expected a position within {self._reach:.4g} m of the shoulder but found {d:.4g} m")
@@ -167,7 +287,7 @@ class CVAESampler:
         prev = torch.get_num_threads()
         torch.set_num_threads(1)
         try:
-            with torch.no_grad():
+            with torch.inference_mode():  # no autograd records (the same kernels as no_grad)
                 out = self.net.decode(torch.from_numpy(xi),
                                       torch.tensor(s, dtype=torch.float32).expand(n, -1),
                                       torch.tensor(th0w, dtype=torch.float32).expand(n, -1))
@@ -184,50 +304,51 @@ class CVAESampler:
         theta0, K = self._check(theta0, K)
         rng = np.random.default_rng(rng)  # a Generator is used as is; an int seed or None makes one
         if s_target is None:
-            s = self.model.fk(theta0)
+            s = self._pose(theta0)
         else:
             s = check_array("s_target", s_target, (6,))
         self._check_pose(s, float(theta0[0]))
         cand = self.decode(theta0, s, self.n_samples, rng)
-        ok = np.all(np.isfinite(cand), axis=1) & self.model.within_limits(cand)
-        n_lim = int(np.sum(~ok))
-        cand = cand[ok]
-        if len(cand):
-            err = self._fk(cand) - s
-            err[:, 3:] = wrap_angle(err[:, 3:])
-            mse = np.mean(err**2, axis=1)
-            keep = mse <= self.mse_tol
-            cand, err, mse = cand[keep], err[keep], mse[keep]
+        if self.engine == "numpy":
+            cand, err, score, n_lim = self._filter(cand, s, theta0)
+        else:
+            cand, err, score, n_lim = filter_reference(self, cand, s, theta0)
         n_pose = self.n_samples - n_lim - len(cand)
         if len(cand) == 0:
             self.last_counts = {"samples": self.n_samples, "off_limits": n_lim, "pose": n_pose, "collision": 0, "kept": 0}
             return CandidateSet(theta0[None].copy(), np.zeros(1), True,
                                 f"no CVAE sample of {self.n_samples} met the joint limits ({n_lim} dropped) "
                                 f"and pose MSE <= {self.mse_tol} ({n_pose} dropped); current configuration only")
-        score = np.sum((cand - theta0) ** 2, axis=1) + np.sum(err**2, axis=1)
         order = np.argsort(score, kind="stable")
         # Best first: refine (if asked) and then check self-collision on what will be returned;
         # a candidate refined off its limits or colliding is dropped and the next one taken.
         keep_th, keep_err = [], []
-        n_coll = n_ref = 0
+        n_coll = n_ref = n_kept = 0
         pos = 0
-        while sum(len(t) for t in keep_th) < K and pos < len(order):
-            batch = order[pos: pos + K - sum(len(t) for t in keep_th)]
+        while n_kept < K and pos < len(order):
+            batch = order[pos: pos + K - n_kept]
             pos += len(batch)
             th, er = cand[batch], err[batch]
             if self.refine:
-                th, er = dls_refine(self.model, th, s, iters=self.refine_iters)
-                ok = self.model.within_limits(th)
-                n_ref += int(np.sum(~ok))
-                th, er = th[ok], er[ok]
+                th, er = self._dls(th, s, iters=self.refine_iters)  # dls_refine's kernel
+                ok = self._within(th)
+                if not ok.all():
+                    n_ref += int(np.count_nonzero(~ok))
+                    th, er = th[ok], er[ok]
             if self._collision is not None and len(th):
-                free = ~self._collision.colliding(th)
-                n_coll += int(np.sum(~free))
-                th, er = th[free], er[free]
+                hit = self._collision.colliding(th)
+                if hit.any():
+                    n_coll += int(np.count_nonzero(hit))
+                    free = ~hit
+                    th, er = th[free], er[free]
             keep_th.append(th)
             keep_err.append(er)
-        cand = np.concatenate(keep_th) if keep_th else np.zeros((0, NTHETA))
-        err = np.concatenate(keep_err) if keep_err else np.zeros((0, 6))
+            n_kept += len(th)
+        if len(keep_th) == 1:
+            cand, err = keep_th[0], keep_err[0]
+        else:
+            cand = np.concatenate(keep_th) if keep_th else np.zeros((0, NTHETA))
+            err = np.concatenate(keep_err) if keep_err else np.zeros((0, 6))
         self.last_counts = {"samples": self.n_samples, "off_limits": n_lim, "pose": n_pose, "collision": n_coll,
                             "refined_off_limits": n_ref, "kept": int(len(cand))}
         if len(cand) == 0:
@@ -238,4 +359,10 @@ class CVAESampler:
         note = (f"{len(cand)} of {self.n_samples} CVAE samples kept ({n_lim} off limits, "
                 f"{n_pose} pose MSE > {self.mse_tol}, {n_coll} in self-collision"
                 + (f", {n_ref} refined off limits; refined by {self.refine_iters} DLS steps)" if self.refine else ")"))
-        return CandidateSet(cand, np.max(np.abs(err), axis=1), False, note)
+        return CandidateSet(cand, np.abs(err).max(axis=1), False, note)
+
+    def _within(self, th: np.ndarray) -> np.ndarray:
+        """``FetchModel.within_limits(th)`` (N, 8) -> (N,) bool, compiled (comparisons only)."""
+        out = np.empty(len(th), dtype=np.bool_)
+        _within(th, self._bounded, self._lo, self._hi, out)
+        return out

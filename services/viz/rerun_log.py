@@ -171,11 +171,10 @@ def _series(name: str, origin: str, legend: bool = True) -> rrb.TimeSeriesView:
     return rrb.TimeSeriesView(origin=origin, name=name, plot_legend=rrb.PlotLegend(corner="LeftTop", visible=legend))
 
 
-def blueprint(playback_speed: float | None = None) -> rrb.Blueprint:
+def blueprint() -> rrb.Blueprint:
     """The default layout: the 3D view large on the left above the colour legend; on the right
     the tracking error (mm), the terms of eq. (20), J* (chosen and the set's spread), the
-    command against its limits and the joint-limit margins. playback_speed : the time panel's
-    (the screenshot tool plays a cut recording to its end in a few frames)."""
+    command against its limits and the joint-limit margins."""
     view3d = rrb.Spatial3DView(
         origin="/world", name="3D: robot, human handle, candidates (ghost arms), forecast and plan",
         eye_controls=rrb.EyeControls3D(position=(-0.5, -1.9, 1.8), look_target=(0.75, 0.1, 0.85),
@@ -190,7 +189,7 @@ def blueprint(playback_speed: float | None = None) -> rrb.Blueprint:
         _series("Joint-limit margins (deg)", "/limits/margin"))
     return rrb.Blueprint(rrb.Horizontal(left, right, column_shares=[3, 2]),
                          rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
-                         rrb.TimePanel(state="collapsed", timeline="step", playback_speed=playback_speed),
+                         rrb.TimePanel(state="collapsed", timeline="step"),
                          auto_layout=False, auto_views=False)
 
 

@@ -1,23 +1,21 @@
 """``darc screenshot``: a PNG of a recording's default view at one step, as Rerun's web viewer
 draws it in a headless Chromium (no internet: rerun-sdk serves the web viewer on loopback).
 
-    darc screenshot --rrd ep.rrd --step 150 --out docs/img/rerun-view.png
+    darc screenshot --rrd ep.rrd --step 75 --out docs/img/rerun-view.png
 
-How: the recording is cut after the step (``rerun rrd split --timeline step``: steps 0..K, the
-static data and the blueprint), served over HTTP on loopback, and opened in the web viewer of
-``rerun --serve-web``; Chromium runs ``--headless=new --remote-debugging-pipe`` with software
-WebGL (SwiftShader) and is driven over the DevTools protocol on that pipe (JSON messages ended
-by NUL on fds 3 and 4). The viewer plays the cut recording once and stops at its last step, K;
-the page is saved once the viewer has loaded and two captures ``--settle`` seconds apart are
-the same. The plots therefore show steps 0..K, as a live session at step K does. The layout
-is the viz's own (:func:`services.viz.rerun_log.blueprint`, as a .rbl beside the cut, with a
-fast playback speed so that the viewer reaches step K within a few frames). Without
-Chromium it says so and exits 1.
-
-Known problem (issue 19, open): under a software rasteriser the playback advances about one
-step per drawn frame whatever the speed, and when it ends the viewer replaces the layout by an
-empty grid, so the capture never settles on the view at step K; on a timeout the last two
-captures are kept beside ``--out`` (``.unsettled.png``, ``.unsettled-before.png``).
+How: the recording is cut after the step (``rerun rrd split --timeline step``: steps 0..K and
+the static data) and re-logged with the viz's blueprint (:func:`services.viz.rerun_log.blueprint`)
+sent as the viz sends it, active and default (a blueprint opened beside the recording, as a
+.rbl, is replaced by an empty grid once the viewer has loaded both), served over HTTP on
+loopback and opened in the web viewer of ``rerun --serve-web``; Chromium runs ``--headless=new --remote-debugging-pipe`` with software WebGL
+(SwiftShader) and is driven over the DevTools protocol on that pipe (JSON messages ended by NUL
+on fds 3 and 4). The step is set, not waited for: through the viewer-control API of the page
+(``window._handle.viewer_control``, :mod:`services.viz.web_control`) the tool waits until the
+viewer holds the cut up to step K and shows the blueprint's views, puts the time cursor at K on
+the ``step`` timeline with playback paused, saves the page once two captures ``--settle``
+seconds apart are the same, and reads the viewer's state again: the PNG is written only if the
+cursor is still at K, paused, under the blueprint's views. The plots therefore show steps 0..K
+with the cursor at K, as a live session at step K does. Without Chromium it says so and exits 1.
 """
 
 from __future__ import annotations
@@ -28,7 +26,6 @@ import fcntl
 import functools
 import json
 import os
-import re
 import select
 import shutil
 import signal
@@ -41,7 +38,8 @@ import time
 from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
-from services.viz.rerun_log import APP_ID, blueprint
+from services.viz import web_control
+from services.viz.rerun_log import blueprint
 from services.viz.viewer import free_port, rerun_cli, serve_web, web_url
 
 SETTLED = 0.005
@@ -49,7 +47,11 @@ SETTLED = 0.005
 rasteriser does not draw every frame to the pixel)."""
 BROWSERS = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
 LOADED_JS = "(() => { const s = document.getElementById('loading_screen'); " \
-            "return !!s && s.classList.contains('hidden') && !!document.querySelector('canvas'); })()"
+            "return !!s && s.classList.contains('hidden') && !!document.querySelector('canvas') && !!window._handle; })()"
+CONTROL_JS = ("window._handle.viewer_control(Uint8Array.from(atob({b64}), c => c.charCodeAt(0)))"
+              ".then(r => btoa(Array.from(r, b => String.fromCharCode(b)).join('')), e => 'error: ' + e.message)")
+"""One viewer-control request (base64 in) to the page; its response, base64 (or 'error: ...')."""
+TIMELINE = "step"
 
 
 PANICKED_JS = "!!(window._handle && window._handle.has_panicked())"
@@ -135,8 +137,17 @@ class DevTools:
         self.call("Emulation.setDeviceMetricsOverride", width=width, height=height, deviceScaleFactor=1, mobile=False)
         self.call("Page.navigate", url=url)
 
-    def evaluate(self, js: str):
-        return self.call("Runtime.evaluate", expression=js, returnByValue=True).get("result", {}).get("value")
+    def evaluate(self, js: str, wait: bool = False):
+        """The value of ``js`` in the page (of the promise it returns when ``wait``)."""
+        return self.call("Runtime.evaluate", expression=js, returnByValue=True, awaitPromise=wait) \
+            .get("result", {}).get("value")
+
+    def control(self, request: bytes) -> bytes:
+        """The web viewer's response to one encoded viewer-control request."""
+        reply = self.evaluate(CONTROL_JS.format(b64=json.dumps(base64.b64encode(request).decode())), wait=True)
+        if not isinstance(reply, str) or reply.startswith("error: "):
+            raise ScreenshotError(f"the web viewer's viewer_control: {reply}")
+        return base64.b64decode(reply)
 
     def png(self) -> bytes:
         return base64.b64decode(self.call("Page.captureScreenshot", format="png", timeout=240)["data"])
@@ -191,61 +202,135 @@ def ui_drawn(png: bytes, at_least: float = 0.03) -> bool:
     return sum(n for v, n in enumerate(hist) if abs(v - mode) > 16) > at_least * sum(hist)
 
 
-def _settled(dt: DevTools, settle: float, timeout: float, last_png: list) -> bytes:
-    """The page once the viewer is loaded and two captures ``settle`` s apart differ in under
-    :data:`SETTLED` of their pixels; ``last_png`` keeps the newest capture (for a timeout)."""
-    end = time.monotonic() + timeout
-    while not dt.evaluate(LOADED_JS):
+def _poll(dt: DevTools, end: float, what: str, ready, timeout: float):
+    """Poll the page every 0.5 s until ``ready(dt)`` gives a value (not None); that value."""
+    while True:
+        if dt.evaluate(PANICKED_JS):
+            raise ScreenshotError(f"the web viewer crashed: {dt.evaluate(PANIC_MESSAGE_JS)}")
+        got = ready(dt)
+        if got is not None:
+            return got
         if time.monotonic() > end:
-            raise ScreenshotError(f"the web viewer did not load within {timeout:.0f} s")
-        time.sleep(0.5)
+            raise ScreenshotError(f"the web viewer {what} within {timeout:.0f} s (try a larger --timeout)")
+        time.sleep(0.5)  # a tool, not a test: the page offers no event to wait on
+
+
+def _recording(state: web_control.State) -> web_control.Recording | None:
+    recs = [r for r in state.recordings if r.store_id.startswith("Recording:")]
+    return recs[0] if len(recs) == 1 else None
+
+
+def _holds(step: int, views: set[str]):
+    """``ready`` for :func:`_poll`: the viewer's recording, once it holds the data up to ``step``
+    on the step timeline, loads nothing more and shows the blueprint's ``views``."""
+    said = [""]
+
+    def ready(dt: DevTools):
+        state = web_control.parse_state(dt.control(web_control.get_state()))
+        rec = _recording(state)
+        last = rec.timelines.get(TIMELINE, (None, None))[1] if rec else None
+        held = f"{TIMELINE} 0..{last}" if last is not None else f"no {TIMELINE} yet"
+        news = (f"darc screenshot: the viewer holds {held} of 0..{step}, "
+                f"{len(state.view_ids & views)} of {len(views)} views, {len(state.loading)} sources loading")
+        if news != said[0]:  # progress, once per change
+            print(news, file=sys.stderr)
+            said[0] = news
+        return rec if last == step and state.view_ids == views and not state.loading else None
+    return ready
+
+
+def _pin(dt: DevTools, step: int) -> None:
+    """The time cursor at ``step`` on the step timeline, playback paused (as the viewer says)."""
+    at = web_control.parse_set_time(dt.control(web_control.set_time_cursor(TIMELINE, step)))
+    if at != (TIMELINE, step):
+        raise ScreenshotError(f"the web viewer put its time cursor at {at[0]} {at[1]}, expected {TIMELINE} {step}")
+
+
+def _still_at(dt: DevTools, step: int, views: set[str]) -> None:
+    """Raise unless the viewer's cursor is at ``step``, paused, under the blueprint's ``views``."""
+    state = web_control.parse_state(dt.control(web_control.get_state()))
+    rec = _recording(state)
+    found = (rec.cursor_timeline, rec.cursor, "playing" if rec.playing else "paused") if rec else None
+    if found != (TIMELINE, step, "paused") or state.view_ids != views:
+        raise ScreenshotError(f"after the capture the viewer was at {found} with {len(state.view_ids & views)} of "
+                              f"{len(views)} blueprint views, expected ({TIMELINE!r}, {step}, 'paused') with all")
+
+
+def _settled(dt: DevTools, settle: float, end: float, timeout: float, last_png: list) -> bytes:
+    """The page once two captures ``settle`` s apart differ in under :data:`SETTLED` of their
+    pixels and show the UI; ``last_png`` keeps the newest two captures (for a timeout)."""
     last = dt.png()
-    while time.monotonic() < end:
+
+    def ready(dt: DevTools):
+        nonlocal last
         time.sleep(settle)
         now = dt.png()
         last_png[:] = [now, last]
-        if dt.evaluate(PANICKED_JS):
-            raise ScreenshotError(f"the web viewer crashed: {dt.evaluate(PANIC_MESSAGE_JS)}")
-        changed = changed_fraction(now, last)
+        changed, last = changed_fraction(now, last), now
         print(f"darc screenshot: {100 * changed:.2f} % of the pixels changed in {settle:g} s", file=sys.stderr)
-        if changed < SETTLED and ui_drawn(now):
-            return now
-        last = now
-    raise ScreenshotError(f"the view did not settle within {timeout:.0f} s (try a larger --timeout)")
+        return now if changed < SETTLED and ui_drawn(now) else None
+    return _poll(dt, end, "view did not settle", ready, timeout)
 
 
-def cut_at(rrd: Path, step: int, out_dir: Path) -> Path:
-    """The recording ``rrd`` up to ``step`` (steps 0..step, static data, blueprint) in out_dir."""
+def view_ids(bp) -> set[str]:
+    """The ids of every view in blueprint ``bp`` (its containers walked)."""
+    from rerun.blueprint.api import Container
+
+    ids, todo = set(), [bp.root_container]
+    while todo:
+        item = todo.pop()
+        if isinstance(item, Container):
+            todo.extend(item.contents)
+        else:
+            ids.add(str(item.id))
+    return ids
+
+
+def last_step(rrd: Path) -> int | None:
+    """The last time on the step timeline of recording ``rrd`` (None: no data on it)."""
+    import pyarrow.compute as pc
+    from rerun.chunk import RrdReader
+
+    last = None
+    for chunk in RrdReader(rrd).stream().to_chunks():
+        if TIMELINE in chunk.timeline_names and chunk.num_rows:
+            top = pc.max(chunk.to_record_batch().column(TIMELINE)).as_py()
+            last = top if last is None else max(last, top)
+    return last
+
+
+def cut_at(rrd: Path, step: int, out_dir: Path, layout) -> Path:
+    """``out_dir/cut.rrd``: the recording ``rrd`` up to ``step`` (steps 0..step and the static
+    data, by ``rerun rrd split``), re-logged with blueprint ``layout`` sent as the viz sends it
+    (active and default), so that the viewer keeps that layout once the file is in."""
+    import rerun as rr
+    from rerun.chunk import RrdReader
+
     cli = rerun_cli()
     if cli is None:
         raise ScreenshotError("no 'rerun' command (pip install rerun-sdk)")
-    res = subprocess.run([cli, "rrd", "split", "--output-dir", str(out_dir), "--timeline", "step", "--time",
+    res = subprocess.run([cli, "rrd", "split", "--output-dir", str(out_dir), "--timeline", TIMELINE, "--time",
                           str(step + 1), str(rrd)], capture_output=True, text=True, env={**os.environ, "CI": "1"})
     parts = sorted(out_dir.glob("*.rrd"), key=lambda p: p.stat().st_mtime)
     first = [p for p in parts if "_0__" in p.name or p.name.endswith("_0.rrd")] or parts[:1]
     if res.returncode != 0 or not first:
         msg = (res.stderr.strip().splitlines() or ["no output"])[-1]
         raise ScreenshotError(f"rerun rrd split of {rrd} at step {step}: {msg}")
-    return _without_blueprint(cli, first[0])
-
-
-BLUEPRINT_ROOTS = ("/viewport", "/time_panel", "/blueprint_panel", "/selection_panel", "/top_panel", "/view/",
-                   "/container/")
-
-
-def _without_blueprint(cli: str, part: Path) -> Path:
-    """``part`` without its blueprint's entities: the cut keeps the blueprint's chunks but not
-    its activation, and the viewer would switch to that half-blueprint once the file is in."""
-    env = {**os.environ, "CI": "1"}
-    listed = subprocess.run([cli, "rrd", "print", str(part)], capture_output=True, text=True, env=env).stdout
-    paths = sorted({m for m in re.findall(r" - (/\S*) - ", listed) if m.startswith(BLUEPRINT_ROOTS)})
-    out = part.with_name("cut.rrd")
-    drop = [arg for path in paths for arg in ("--drop-entity", path)]
-    res = subprocess.run([cli, "rrd", "filter", *drop, "-o", str(out), str(part)], capture_output=True, text=True,
-                         env=env)
-    if res.returncode != 0:
-        raise ScreenshotError(f"rerun rrd filter: {(res.stderr.strip().splitlines() or ['no output'])[-1]}")
+    reader = RrdReader(first[0])
+    store = reader.recordings()[0]
+    out = out_dir / "cut.rrd"
+    rec = rr.RecordingStream(store.application_id, recording_id=store.recording_id)
+    rec.save(out)
+    rec.send_blueprint(layout, make_active=True, make_default=True)
+    # the split carries the blueprint's chunks as entities of the recording: not re-logged
+    rec.send_chunks(reader.stream(store=store).drop(content=[f"{root}/**" for root in BLUEPRINT_ROOTS]))
+    rec.flush()
+    rec.disconnect()
     return out
+
+
+BLUEPRINT_ROOTS = ("/viewport", "/time_panel", "/blueprint_panel", "/selection_panel", "/top_panel", "/view",
+                   "/container")
 
 
 class _Files(SimpleHTTPRequestHandler):
@@ -272,16 +357,24 @@ def screenshot(rrd: str, step: int, out: str, width: int = 1600, height: int = 1
     files = ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(_Files, directory=str(work)))
     threading.Thread(target=files.serve_forever, daemon=True).start()
     server, dt, last = None, None, []
+    end = time.monotonic() + timeout
     try:
-        part = cut_at(Path(rrd).resolve(), step, work)
-        # the cut keeps the blueprint but not its activation; played fast: at its end (step K) at once
-        blueprint(playback_speed=200.0).save(APP_ID, work / "darc.rbl")
+        layout = blueprint()
+        views = view_ids(layout)
+        part = cut_at(Path(rrd).resolve(), step, work, layout)
+        top = last_step(part)
+        if top != step:
+            raise ScreenshotError(f"--step: expected a step of the recording (0..{top}) but found {step}")
         server = serve_web(web, grpc)
         _wait_port(web, server, 30.0)
         dt = DevTools(chrome, width, height, str(work / "profile"))
         at = f"http://127.0.0.1:{files.server_address[1]}"
-        dt.open_page(web_url(web, f"{at}/{part.name}", f"{at}/darc.rbl"), width, height)
-        png = _settled(dt, settle, timeout, last)
+        dt.open_page(web_url(web, f"{at}/{part.name}"), width, height)
+        _poll(dt, end, "did not load", lambda d: d.evaluate(LOADED_JS) or None, timeout)
+        _poll(dt, end, f"did not hold the recording up to step {step}", _holds(step, views), timeout)
+        _pin(dt, step)
+        png = _settled(dt, settle, end, timeout, last)
+        _still_at(dt, step, views)
     except (ScreenshotError, KeyboardInterrupt):
         if last:  # the last two captures when it gave up, for a look
             Path(out).with_suffix(".unsettled.png").write_bytes(last[0])

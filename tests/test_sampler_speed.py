@@ -1,0 +1,196 @@
+"""The sampler's fast path (issue 17) against straightforward references, bit for bit.
+
+A candidate set is a function of (theta0, seed, step): the compiled filter, the batched
+self-collision check, the vectorised theta -> q map and the sampler's own f(theta0) must give
+exactly (np.array_equal, not allclose) what the per-row numpy / Pinocchio code gives.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from services.domain.candidates import CandidateSet, dls_refine
+from services.domain.fastfk import FastFK
+from services.domain.robot import NTHETA, FetchModel, wrap_angle
+from services.domain.scenario import THETA_GIVEN
+from services.sampler.collision import SelfCollision, ThetaToQ
+from services.sampler.sampler import CVAESampler, filter_reference
+
+GIVEN = np.array(THETA_GIVEN, dtype=float)
+
+
+@pytest.fixture(scope="module")
+def fm():
+    return FetchModel()
+
+
+@pytest.fixture(scope="module")
+def coll(fm):
+    return SelfCollision(fm)
+
+
+@pytest.fixture(scope="module")
+def samplers(fm):
+    return {"cvae": CVAESampler(fetch_model=fm, refine=True), "cvae-raw": CVAESampler(fetch_model=fm)}
+
+
+def _configs(fm, rng, n):
+    """Random configurations within limits, continuous joints far outside [-pi, pi] too."""
+    th = fm.random_theta(rng, n)
+    th[:, fm.limits.continuous] *= rng.uniform(-8, 8, (n, int(fm.limits.continuous.sum())))
+    return th
+
+
+def test_theta_to_q_equals_the_model_loop(fm):
+    rng = np.random.default_rng(0)
+    f = ThetaToQ(fm)
+    for n in (1, 2, 7, 20, 100, 3000):
+        th = _configs(fm, rng, n)
+        assert np.array_equal(f(th), fm.theta_to_q(th))
+
+
+def test_batched_collision_equals_the_per_row_loop(fm, coll):
+    rng = np.random.default_rng(1)
+    th = _configs(fm, rng, 3000)
+    fast, ref = coll.colliding(th), coll.colliding_reference(th)
+    assert 0.05 < ref.mean() < 0.95  # both colliding and free rows are compared
+    assert np.array_equal(fast, ref)
+    for n in (0, 1, 3, 20):
+        assert np.array_equal(coll.colliding(th[:n]), coll.colliding_reference(th[:n]))
+    assert coll.colliding(th[0]).shape == (1,)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 40), scale=st.floats(0.0, 1.0))
+def test_collision_property(fm, coll, seed, n, scale):
+    """Rows drawn between the Given configuration and random ones (scale), so that near-contact
+    configurations come up as well as clear ones."""
+    rng = np.random.default_rng(seed)
+    th = GIVEN + scale * (fm.random_theta(rng, n) - GIVEN)
+    assert np.array_equal(coll.colliding(th), coll.colliding_reference(th))
+
+
+def _decoded(smp, rng, theta0, n=100):
+    """Decoder output as the filter sees it, with non-finite and off-limit rows mixed in."""
+    s = smp.model.fk(theta0)
+    cand = smp.decode(theta0, s, n, rng)
+    k = rng.integers(0, n, size=6)
+    cand[k[0], 3] = np.nan
+    cand[k[1], 0] = np.inf
+    cand[k[2], 5] = -np.inf
+    cand[k[3], 1] = smp.model.limits.upper[1] + 1e-9
+    cand[k[4], 2] = smp.model.limits.lower[2]  # on the bound: kept by the limits
+    cand[k[5], 7] += 40.0  # a continuous joint far out: kept by the limits
+    return cand, s
+
+
+@pytest.mark.parametrize("mse_tol", [0.02, 2e-4, 1e-30])
+def test_compiled_filter_equals_the_numpy_statements(fm, mse_tol):
+    smp = CVAESampler(fetch_model=fm, mse_tol=mse_tol)
+    rng = np.random.default_rng(2)
+    n_kept = 0
+    for theta0 in [GIVEN] + list(fm.random_theta(rng, 60, margin=0.05)):
+        cand, s = _decoded(smp, rng, theta0)
+        fast = smp._filter(cand, s, theta0)
+        ref = filter_reference(smp, cand, s, theta0)
+        for a, b in zip(fast[:3], ref[:3]):
+            assert a.shape == b.shape and np.array_equal(a, b)
+        assert fast[3] == ref[3]
+        n_kept += len(ref[0])
+    if mse_tol == 0.02:
+        assert n_kept > 500  # the scores of many kept rows were compared
+
+
+def test_compiled_filter_at_the_tolerance_boundary(fm):
+    """mse_tol set to a row's own MSE as numpy computes it: the row is kept (<=) by both."""
+    smp = CVAESampler(fetch_model=fm)
+    rng = np.random.default_rng(3)
+    cand, s = _decoded(smp, rng, GIVEN)
+    ok = np.all(np.isfinite(cand), axis=1) & fm.within_limits(cand)
+    err = FastFK(fm)(cand[ok]) - s
+    err[:, 3:] = wrap_angle(err[:, 3:])
+    for tol in np.mean(err**2, axis=1)[:10]:
+        smp.mse_tol = float(tol)
+        fast, ref = smp._filter(cand, s, GIVEN), filter_reference(smp, cand, s, GIVEN)
+        assert np.array_equal(fast[0], ref[0]) and np.array_equal(fast[2], ref[2])
+
+
+def test_own_pose_equals_model_fk(fm, samplers):
+    smp = samplers["cvae"]
+    for th in _configs(fm, np.random.default_rng(4), 200):
+        assert np.array_equal(smp._pose(th), fm.fk(th))
+
+
+def _reference_generate(smp: CVAESampler, theta0, K, seed) -> CandidateSet:
+    """The candidate draw written plainly (the code before issue 17's speed-up): FetchModel.fk,
+    numpy filter, dls_refine, FetchModel.within_limits and the per-row collision loop."""
+    lim = smp.model.limits
+    theta0 = np.array(theta0, dtype=float)
+    b = ~lim.continuous
+    theta0[b] = np.clip(theta0[b], lim.lower[b], lim.upper[b])
+    rng = np.random.default_rng(seed)
+    s = smp.model.fk(theta0)
+    cand = smp.decode(theta0, s, smp.n_samples, rng)
+    ok = np.all(np.isfinite(cand), axis=1) & smp.model.within_limits(cand)
+    n_lim = int(np.sum(~ok))
+    cand = cand[ok]
+    err = FastFK(smp.model)(cand) - s
+    err[:, 3:] = wrap_angle(err[:, 3:])
+    keep = np.mean(err**2, axis=1) <= smp.mse_tol
+    cand, err = cand[keep], err[keep]
+    n_pose = smp.n_samples - n_lim - len(cand)
+    if len(cand) == 0:
+        return CandidateSet(theta0[None].copy(), np.zeros(1), True, "no CVAE sample")
+    order = np.argsort(np.sum((cand - theta0) ** 2, axis=1) + np.sum(err**2, axis=1), kind="stable")
+    th_out, er_out, n_coll, n_ref, pos = [], [], 0, 0, 0
+    while sum(len(t) for t in th_out) < K and pos < len(order):
+        batch = order[pos: pos + K - sum(len(t) for t in th_out)]
+        pos += len(batch)
+        th, er = cand[batch], err[batch]
+        if smp.refine:
+            th, er = dls_refine(smp.model, th, s, iters=smp.refine_iters)
+            ok = smp.model.within_limits(th)
+            n_ref += int(np.sum(~ok))
+            th, er = th[ok], er[ok]
+        if len(th):
+            free = ~smp._collision.colliding_reference(th)
+            n_coll += int(np.sum(~free))
+            th, er = th[free], er[free]
+        th_out.append(th)
+        er_out.append(er)
+    cand, err = np.concatenate(th_out), np.concatenate(er_out)
+    if len(cand) == 0:
+        return CandidateSet(theta0[None].copy(), np.zeros(1), True, "none of the")
+    return CandidateSet(cand, np.max(np.abs(err), axis=1), False,
+                        f"{len(cand)} of {smp.n_samples} CVAE samples kept ({n_lim} off limits, "
+                        f"{n_pose} pose MSE > {smp.mse_tol}, {n_coll} in self-collision")
+
+
+@pytest.mark.parametrize("name", ["cvae", "cvae-raw"])
+def test_generate_equals_the_plain_reference(fm, samplers, name):
+    """Episode-like and near-limit theta0 (fallbacks included): theta, pose_error, fallback and
+    the start of the note are those of the plain code, bit for bit."""
+    smp = samplers[name]
+    rng = np.random.default_rng(5)
+    lim = fm.limits
+    inputs = [GIVEN + rng.normal(0, 0.05, NTHETA) for _ in range(25)] + list(fm.random_theta(rng, 25))
+    for _ in range(20):  # bounded joints on, a hair past (within LIMIT_TOLERANCE) or inside a bound
+        th = GIVEN + rng.normal(0, 0.05, NTHETA)
+        j = int(rng.choice(np.flatnonzero(~lim.continuous)))
+        th[j] = (lim.upper[j] + rng.choice([0.0, 0.01, -0.02])) if rng.random() < 0.5 else \
+            (lim.lower[j] - rng.choice([0.0, 0.01, -0.02]))
+        inputs.append(th)
+    n_fallback = 0
+    for i, th in enumerate(inputs):
+        seed = int(rng.integers(2**32))
+        K = int(rng.choice([1, 5, 20, 50]))
+        got, ref = smp.generate(th, K, seed), _reference_generate(smp, th, K, seed)
+        assert got.fallback == ref.fallback, i
+        assert got.theta.shape == ref.theta.shape and np.array_equal(got.theta, ref.theta), i
+        assert np.array_equal(got.pose_error, ref.pose_error), i
+        assert got.note.startswith(ref.note), (got.note, ref.note)
+        n_fallback += got.fallback
+    assert 0 < n_fallback < len(inputs)  # both branches compared
