@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test install bench clean lock mutants
+.PHONY: run test install bench clean lock mutants mutants-resume
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -59,12 +59,37 @@ $(MUTVENV)/.installed: $(STAMP)
 		> "$$($(MUTVENV)/bin/python -c "import sysconfig; print(sysconfig.get_paths()['purelib'])")/darc_main_venv.pth"
 	touch $@
 
+# mutmut re-runs every mutant named on its command line, checked or not, so `make mutants` starts
+# over from a fresh mutants/mutants tree (mutmut 3.8.1 keeps an old mutated file while it measures
+# coverage, so a changed source got its mutants from stale line numbers). `make mutants-resume`
+# runs only the not-checked ones against the sources as they were, with the current tests; the
+# test-to-function map is emptied so that mutmut maps every test afresh (it maps only tests it
+# has not seen: an edited test kept a stale map and its mutants were reported as survivors).
+# Equivalent mutants are listed with the reason in tests/mutants_equivalent.txt.
+MUTJOBS ?= 2
+MUTRUN = cd $(MUTDIR) && nice -n 19 ../$(MUTVENV)/bin/mutmut run --max-children $(MUTJOBS)
+define mutants_score
+	cd $(MUTDIR) && ../$(MUTVENV)/bin/mutmut results --all true > results.txt
+	$(BIN)/python tests/mutation_score.py --equivalent tests/mutants_equivalent.txt --mutants-dir $(MUTDIR)/mutants \
+		$(MUTANTS) < $(MUTDIR)/results.txt | tee $(MUTDIR)/score.txt
+endef
+
 mutants: $(MUTVENV)/.installed
+	rm -rf $(MUTDIR)/mutants
 	mkdir -p $(MUTDIR)
 	tar cf - services proto darc models tests pyproject.toml | tar xf - -C $(MUTDIR)
-	cd $(MUTDIR) && ../$(MUTVENV)/bin/mutmut run --max-children 2 $(MUTANTS)
+	$(MUTRUN) $(MUTANTS)
+	$(mutants_score)
+
+mutants-resume: $(MUTVENV)/.installed
+	tar cf - tests | tar xf - -C $(MUTDIR)
+	$(BIN)/python -c "import json, sys; p = sys.argv[1]; d = json.load(open(p)); \
+		d.update(tests_by_mangled_function_name={}, duration_by_test={}); json.dump(d, open(p, 'w'))" \
+		$(MUTDIR)/mutants/mutmut-stats.json
 	cd $(MUTDIR) && ../$(MUTVENV)/bin/mutmut results --all true > results.txt
-	$(BIN)/python tests/mutation_score.py $(MUTANTS) < $(MUTDIR)/results.txt | tee $(MUTDIR)/score.txt
+	$(BIN)/python tests/mutation_score.py --unchecked $(MUTANTS) < $(MUTDIR)/results.txt > $(MUTDIR)/unchecked.txt
+	if grep -q . $(MUTDIR)/unchecked.txt; then $(MUTRUN) $$(cat unchecked.txt); fi
+	$(mutants_score)
 
 clean:
 	rm -rf $(VENV) $(MUTVENV) $(MUTDIR)
