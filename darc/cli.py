@@ -278,7 +278,7 @@ def _bench_loop(args) -> int:
     res = bench_loop(rate=args.rate, seconds=args.seconds, method=args.method, base_port=args.base_port,
                      generator=args.generator, backend=args.backend, speculate=not args.no_speculate, plant=args.plant,
                      load=args.load, config=args.config, rt_priority=args.rt_priority, nice=args.nice, cpus=args.cpus,
-                     switch_interval=args.switch_interval)
+                     switch_interval=args.switch_interval, cpu_latency_us=args.cpu_latency_us)
     print(json.dumps(res) if args.json else
           f"{res['rate_hz']:g} Hz, {res['steps']} steps, load {res['load']}: missed {res['missed']}, state->command "
           f"p50 {res['p50_ms']:.2f} ms, p99 {res['p99_ms']:.2f} ms (load average {res['loadavg_1min']})")

@@ -69,7 +69,8 @@ SHORTCUTS: dict[str, tuple[str, tuple[tuple[str, str], ...]]] = {
     "record": ("--record", (("viz", "record"),)),
     "spawn": ("--spawn", (("viz", "spawn"),)),
     **{name: (flag, tuple((s, name) for s in CONTROL_PATH)) for name, flag in (
-        ("rt_priority", "--rt-priority"), ("nice", "--nice"), ("cpus", "--cpus"), ("switch_interval", "--switch-interval"))},
+        ("rt_priority", "--rt-priority"), ("nice", "--nice"), ("cpus", "--cpus"), ("switch_interval", "--switch-interval"),
+        ("cpu_latency_us", "--cpu-latency"))},
 }
 """The ``darc up`` flags that set service fields."""
 

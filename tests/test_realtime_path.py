@@ -258,3 +258,22 @@ def test_services_start_with_one_blas_thread_unless_the_user_set_it(monkeypatch)
     assert all(service_env()[k] == "1" for k in BLAS_THREADS)
     monkeypatch.setenv("OPENBLAS_NUM_THREADS", "4")
     assert service_env()["OPENBLAS_NUM_THREADS"] == "4"
+
+
+def test_the_cpu_latency_request_writes_its_value_and_a_refusal_is_reported(tmp_path):
+    from services.runtime.affinity import _LatencyRequest
+
+    f = tmp_path / "cpu_dma_latency"
+    f.write_bytes(b"")
+    req = _LatencyRequest(0, path=str(f))
+    assert f.read_bytes() == (0).to_bytes(4, sys.byteorder, signed=True) and req.latency_us == 0
+    os.close(req.fd)
+    out = in_child(
+        "import os\n"
+        "def refuse(*a, **k): raise PermissionError(13, 'Permission denied')\n"
+        "os.open = refuse\n"
+        "from services.runtime.affinity import Scheduling, apply_scheduling\n"
+        "print(apply_scheduling(Scheduling(cpu_latency_us=0)).summary)")
+    assert "refused: cpu latency 0 us: [Errno 13] Permission denied" in out
+    with pytest.raises(ValueError, match="cpu_latency_us: expected -1 \\(none\\) or microseconds >= 0 but found -2"):
+        Scheduling(cpu_latency_us=-2)

@@ -38,12 +38,15 @@ class Scheduling:
     """rt_priority : SCHED_FIFO priority 1..99 (0: the normal time-sharing policy).
     nice : nice level -20..19 (applied under the normal policy, or when SCHED_FIFO is refused).
     cpus : CPUs to run on (empty: all allowed). switch_interval : shorten the GIL switch interval
-    to :data:`SWITCH_INTERVAL_S`."""
+    to :data:`SWITCH_INTERVAL_S`. cpu_latency_us : hold a PM QoS request on
+    ``/dev/cpu_dma_latency`` for this many microseconds while the process runs (-1: none; 0:
+    idle CPUs poll instead of halting, so a wake-up costs no idle-state exit; machine-wide)."""
 
     rt_priority: int = 0
     nice: int = 0
     cpus: tuple[int, ...] = ()
     switch_interval: bool = False
+    cpu_latency_us: int = -1
 
     def __post_init__(self):
         if isinstance(self.rt_priority, bool) or not isinstance(self.rt_priority, int) or not 0 <= self.rt_priority <= 99:
@@ -54,6 +57,9 @@ class Scheduling:
         if any(isinstance(c, bool) or not isinstance(c, int) or c < 0 for c in cpus):
             raise ValueError(f"cpus: expected CPU numbers >= 0 but found {list(cpus)!r}")
         object.__setattr__(self, "cpus", cpus)
+        v = self.cpu_latency_us
+        if isinstance(v, bool) or not isinstance(v, int) or v < -1:
+            raise ValueError(f"cpu_latency_us: expected -1 (none) or microseconds >= 0 but found {v!r}")
 
     @property
     def default(self) -> bool:
@@ -69,10 +75,13 @@ class Applied:
     nice: int = 0
     cpus: tuple[int, ...] = ()
     refused: list[str] = field(default_factory=list)
+    cpu_latency: object = None  # the open /dev/cpu_dma_latency file: the request lasts while it is open
 
     @property
     def summary(self) -> str:
         s = f"{self.policy}, nice {self.nice}, cpus {','.join(map(str, self.cpus)) or 'all'}"
+        if self.cpu_latency is not None:
+            s += f", cpu latency {self.cpu_latency.latency_us} us"
         return s + (f" (refused: {'; '.join(self.refused)})" if self.refused else "")
 
 
@@ -127,6 +136,22 @@ def _set_nice(nice: int, out: Applied) -> None:
         out.refused.append(f"nice {nice}: {exc}")
 
 
+class _LatencyRequest:
+    """An open ``/dev/cpu_dma_latency`` holding ``latency_us`` (closed with the process)."""
+
+    def __init__(self, latency_us: int, path: str = "/dev/cpu_dma_latency"):
+        self.latency_us = latency_us
+        self.fd = os.open(path, os.O_WRONLY)
+        os.write(self.fd, int(latency_us).to_bytes(4, sys.byteorder, signed=True))
+
+
+def _hold_cpu_latency(us: int, out: Applied) -> None:
+    try:
+        out.cpu_latency = _LatencyRequest(us)
+    except OSError as exc:
+        out.refused.append(f"cpu latency {us} us: {exc}")
+
+
 def apply_scheduling(s: Scheduling) -> Applied:
     """Apply ``s`` to every thread of the process, at start before the Zenoh session opens
     (later threads inherit it); never raises on a refusal, records it in ``refused``. With
@@ -137,6 +162,8 @@ def apply_scheduling(s: Scheduling) -> Applied:
     if s.nice and not fifo:
         _set_nice(s.nice, out)
     out.nice = os.getpriority(os.PRIO_PROCESS, 0)
+    if s.cpu_latency_us >= 0:
+        _hold_cpu_latency(s.cpu_latency_us, out)
     if s.switch_interval:
         sys.setswitchinterval(SWITCH_INTERVAL_S)
     return out
@@ -164,12 +191,13 @@ class SchedFields:
     nice: int = 0
     cpus: tuple[int, ...] = ()
     switch_interval: bool = False
+    cpu_latency_us: int = -1
 
     def __post_init__(self):
         self.scheduling()  # validates, with Scheduling's messages
 
     def scheduling(self) -> Scheduling:
-        return Scheduling(self.rt_priority, self.nice, tuple(self.cpus), bool(self.switch_interval))
+        return Scheduling(self.rt_priority, self.nice, tuple(self.cpus), bool(self.switch_interval), self.cpu_latency_us)
 
 
 def _cpu_list(text: str) -> tuple[int, ...]:
@@ -189,3 +217,6 @@ def add_sched_args(p, **kw) -> None:
     p.add_argument("--cpus", type=_cpu_list, metavar="LIST", **kw, help="CPU affinity, e.g. 1 or 0,1 (default all)")
     p.add_argument("--switch-interval", dest="switch_interval", action="store_true", **kw,
                    help=f"shorten the GIL switch interval to {SWITCH_INTERVAL_S * 1e3:g} ms (Python's default: 5 ms)")
+    p.add_argument("--cpu-latency", dest="cpu_latency_us", type=int, metavar="US", **kw,
+                   help="hold /dev/cpu_dma_latency at US microseconds while running (0: idle CPUs poll, no idle-state "
+                        "exit on a wake-up; machine-wide, costs idle power; needs root; default: untouched)")
