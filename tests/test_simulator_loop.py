@@ -114,6 +114,9 @@ def test_realtime_deadman_after_two_periods_and_late_answers_count_missed():
     assert (s["missed"], loop.sim.missed, s["steps"], s["done"]) == (3, 1, 5, True)
     # latencies: step 0, 2 (0.5 -> 0.8), 4; step 1's late answer was rejected, so it has none
     assert loop.latencies_ms().tolist() == pytest.approx([125.0, 300.0, 200.0], abs=1e-9)
+    # the simulator's log line names them: step 2 answered 300 ms after its state, 1 and 3 never
+    assert loop.late_at == [1, 2, 3]
+    assert loop.describe_late() == "1 (never), 2 (300.0 ms), 3 (never)"
 
 
 def test_latency_figures_from_injected_times():

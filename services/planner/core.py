@@ -35,6 +35,7 @@ from services.domain.cost import CostWeights
 from services.domain.errors import DarcValueError, check_array
 from services.domain.human import Disturbance
 from services.domain.robot import NPOSE, NTHETA, NU, FetchModel, wrap_angle
+from services.domain.scenario import THETA_GIVEN
 from services.planner import riccati
 from services.planner.fast import FusedEvaluator
 
@@ -367,6 +368,22 @@ class Planner:
             th = np.zeros(NTHETA)
             self.evaluate(th[None], th, np.zeros(2), np.zeros((config.H + 1, NPOSE)))
             riccati.rollout_compiled(np.eye(NPOSE, NU), np.zeros((1, NPOSE)), np.zeros(NPOSE), self.weights, Rinv=self._Rinv)
+        self._warm_control()
+
+    def _warm_control(self) -> None:
+        """Run once, now, what a step runs only sometimes: a spread pose transition (its null-space
+        refinement: 18 ms on its first call, at step 4 of a 100 Hz realtime episode, where it
+        missed the deadline) and, with ``solver='qp'``, the CasADi import and the limit-aware QP
+        for this horizon. Leaves the planner's state untouched."""
+        th = np.array(THETA_GIVEN, dtype=float)
+        self.transition(th, th + 0.01)
+        if self.config.solver != "qp":
+            return
+        from services.planner.constrained import solve_constrained
+
+        solve_constrained(np.zeros((NPOSE, NU)), np.zeros((self.config.H, NPOSE)), np.zeros(NPOSE), self.weights,
+                          self.dist, 0.0, u_max=self.model.limits.u_max, theta_bar=th, limits=self.model.limits,
+                          dt=self.config.dt)
 
     def reset(self, seed: int | None = None) -> None:
         """A new episode: step 0, no transition under way (and the seed, if given)."""

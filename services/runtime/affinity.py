@@ -13,6 +13,7 @@ computer grants them.
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import sys
 import threading
@@ -220,3 +221,13 @@ def add_sched_args(p, **kw) -> None:
     p.add_argument("--cpu-latency", dest="cpu_latency_us", type=int, metavar="US", **kw,
                    help="hold /dev/cpu_dma_latency at US microseconds while running (0: idle CPUs poll, no idle-state "
                         "exit on a wake-up; machine-wide, costs idle power; needs root; default: untouched)")
+
+
+def settle_heap() -> int:
+    """Collect once, then move every object alive now (modules, models, kernels: what start-up
+    made) into the collector's permanent generation (``gc.freeze``), so that a later full
+    collection on the control path does not walk them. Call when start-up is over; returns the
+    number of frozen objects."""
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()

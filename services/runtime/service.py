@@ -37,7 +37,7 @@ import zenoh
 from proto import codec, keys
 from proto.schema import MAX_STR, SCHEMA_VERSION, ProtoError
 from services.domain.errors import Rejected
-from services.runtime.affinity import Scheduling, apply_scheduling, demote_this_thread
+from services.runtime.affinity import Scheduling, apply_scheduling, demote_this_thread, settle_heap
 from services.runtime.transport import TransportConfig
 
 VERSION = "0.1.0"
@@ -441,6 +441,7 @@ class Service:
         """Declare the liveliness token ``darc/<robot>/alive/<name>``: call once every
         subscription and queryable is declared, so 'alive' means 'ready to serve'."""
         if self._token is None:
+            settle_heap()
             self._token = self.session.liveliness().declare_token(keys.alive(self.robot, self.name))
             log.info("%s ready", self.name)
 

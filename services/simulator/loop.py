@@ -60,6 +60,10 @@ simulator and ``darc up`` say so and exit 3. Realtime counts every late answer a
 loaded machine or a fault test misses some steps and still succeeds; 0 allows none."""
 
 
+LATE_LISTED = 50
+"""How many missed realtime steps the simulator names in its log at the episode's end."""
+
+
 def missed_failure(summary: dict, max_missed: float = MAX_MISSED) -> str:
     """'' when the episode ``summary`` (steps, missed, done) stays within the bound
     ``max_missed`` (a fraction of its steps) or was stopped before its end, else the one-line
@@ -118,6 +122,7 @@ class EpisodeLoop:
         self.received: dict[int, float] = {}  # step -> first arrival of a command answering it
         self.published: dict[int, float] = {}  # step -> when its state was observed for publishing
         self.late = 0  # realtime: steps whose answer had not arrived by their tick
+        self.late_at: list[int] = []  # realtime: the first LATE_LISTED of those steps
         self.degraded = 0
         self.method: str | None = None
         self.commanded = np.full((sim.cfg.steps, NU), np.nan)  # (T, 9) the command each step was given
@@ -227,7 +232,10 @@ class EpisodeLoop:
         k, (cmd, why) = self.sim.t, self._decide()
         if self.clock == "realtime":
             with self._cv:
-                self.late += int(k not in self.received)
+                if k not in self.received:
+                    self.late += 1
+                    if len(self.late_at) < LATE_LISTED:
+                        self.late_at.append(k)
         if cmd is None:
             self._reason = why
             if self.clock == "lockstep":
@@ -253,6 +261,13 @@ class EpisodeLoop:
         with self._cv:
             return np.array([self.received[k] - t for k, t in sorted(self.published.items())
                              if k in self.received]) * 1e3
+
+    def describe_late(self) -> str:
+        """The missed realtime steps named in :attr:`late_at`, each with its state -> command
+        time in ms, or 'never' when no command answered it, e.g. ``'4 (12.1 ms), 5 (never)'``."""
+        with self._cv:
+            return ", ".join(f"{k} ({(self.received[k] - self.published[k]) * 1e3:.1f} ms)"
+                             if k in self.received and k in self.published else f"{k} (never)" for k in self.late_at)
 
     def summary(self) -> dict:
         """The ``episode`` report: scenario, seed, steps, total_cost, tracking_error,

@@ -193,6 +193,9 @@ def serve(cfg: SimulatorConfig, transport: TransportConfig) -> dict | None:
             if svc.wait(0.2):
                 break
         log.info("episode: %s", summary)
+        if loop.late_at:
+            more = f" (first {len(loop.late_at)} of {loop.late})" if loop.late > len(loop.late_at) else ""
+            log.info("missed steps%s (state -> command ms, or never): %s", more, loop.describe_late())
     if hasattr(plant, "close"):
         plant.close()
     result = sim.result()
