@@ -5,7 +5,9 @@ simulator + predictor on C, each service started by hand with `--config` the fil
 - the routed lockstep episode gives exactly `darc up`'s C_total for the same configuration;
 - a partition: B's link is cut for 30 periods of a realtime episode and restored; no command
   answering a state older than the one before is ever applied, the robot is stopped during the
-  cut, and it moves again after it.
+  cut, and it moves again after it;
+- the secure profile through the router: certificates naming the router's addresses, TLS
+  clients, and a forger whose commands the router's ACL drops (C_total again `darc up`'s).
 
 The test makes the namespaces itself (`ip netns add`, veth pairs whose addresses, 10.200.x.y,
 exist only inside them) and removes them at the end, also on failure. It skips, saying why,
@@ -98,9 +100,11 @@ class Hosts:
         return subprocess.Popen(["ip", "netns", "exec", self.ns[host], PY, *args], cwd=ROOT, stdout=out,
                                 stderr=kw.pop("stderr", None) or open(log, "w"), start_new_session=True, **kw)
 
-    def service(self, host: str, name: str, config: Path, logdir: Path, *extra: str) -> subprocess.Popen:
+    def service(self, host: str, name: str, config: Path, logdir: Path, *extra: str,
+                secure: Path | None = None) -> subprocess.Popen:
+        sec = ("--secure", str(secure)) if secure else ()
         return self.start(host, ["-m", f"services.{name}", "--config", str(config), "--mode", "client",
-                                 "--connect", self.router[host], *extra], logdir / f"{name}.log")
+                                 "--connect", self.router[host], *sec, *extra], logdir / f"{name}.log")
 
 
 
@@ -113,27 +117,33 @@ def print_config(path: Path, *flags: str) -> Path:
     return path
 
 
-def start_router(hosts: Hosts, logdir: Path) -> subprocess.Popen:
-    router = hosts.start("A", ["-m", "darc.cli", "router", "--listen", f"tcp/0.0.0.0:{PORT}"], logdir / "router.log",
-                         stderr=subprocess.PIPE, text=True)
+def start_router(hosts: Hosts, logdir: Path, secure: Path | None = None) -> subprocess.Popen:
+    sec = ["--secure", str(secure)] if secure else []
+    router = hosts.start("A", ["-m", "darc.cli", "router", "--listen", f"tcp/0.0.0.0:{PORT}", *sec],
+                         logdir / "router.log", stderr=subprocess.PIPE, text=True)
     wait_line(router, "router up", 60)
     return router
 
 
-def run_routed(hosts: Hosts, config: Path, logdir: Path, trace: Path, sim_extra=(), during=None) -> dict:
-    """Router on A, sampler + planner on B, predictor + simulator on C, by hand with ``config``;
-    ``during(procs)`` runs while the episode does. The simulator's exit code and the others'."""
-    procs = {"router": start_router(hosts, logdir)}
+def run_routed(hosts: Hosts, config: Path, logdir: Path, trace: Path, sim_extra=(), during=None,
+               secure: Path | None = None, before_sim=None) -> dict:
+    """Router on A, sampler + planner on B, predictor + simulator on C, by hand with ``config``
+    (``secure``: the certificates, mutual TLS and the routed ACL); ``before_sim(procs)`` runs
+    before the simulator starts, ``during(procs)`` while the episode does. The exit codes."""
+    procs = {"router": start_router(hosts, logdir, secure)}
     try:
         for host, name in (("B", "sampler"), ("B", "planner"), ("C", "predictor")):
-            procs[name] = hosts.service(host, name, config, logdir)
-        procs["simulator"] = hosts.service("C", "simulator", config, logdir, "--trace", str(trace), *sim_extra)
+            procs[name] = hosts.service(host, name, config, logdir, secure=secure)
+        if before_sim is not None:
+            before_sim(procs)
+        procs["simulator"] = hosts.service("C", "simulator", config, logdir, "--trace", str(trace), *sim_extra,
+                                           secure=secure)
         if during is not None:
             during(procs)
         sim_code = procs["simulator"].wait(timeout=600)
     finally:
         codes = {}
-        for name in ("sampler", "planner", "predictor", "simulator", "router"):
+        for name in ("sampler", "planner", "predictor", "simulator", "forger", "router"):
             if name in procs:
                 try:
                     codes[name] = stop(procs[name], timeout=20)
@@ -159,13 +169,72 @@ def test_routed_lockstep_episode_equals_darc_up(hosts, tmp_path):
     run_routed(hosts, config, tmp_path, trace)
     routed = np.load(trace)
     assert len(routed["cost"]) == 30 and np.all(routed["answered"] == np.arange(30))  # every step its own command
+    assert float(routed["cost"].sum()) == darc_up_cost(config, 30), "the routed episode's C_total differs from darc up's"
+
+
+def darc_up_cost(config: Path, steps: int) -> float:
+    """C_total of ``darc up --config config`` on this host (loopback)."""
     up = subprocess.run([PY, "-m", "darc.cli", "up", "--config", str(config), "--json", "--base-port",
                          str(free_base_port()), "--timeout", "600"], capture_output=True, text=True, cwd=ROOT,
                         timeout=700)
     assert up.returncode == 0, up.stderr[-3000:]
     res = json.loads(up.stdout)
-    assert res["steps"] == 30
-    assert float(routed["cost"].sum()) == res["total_cost"], "the routed episode's C_total differs from darc up's"
+    assert res["steps"] == steps
+    return res["total_cost"]
+
+
+FORGER = """
+import os, sys, zenoh
+from proto import codec, keys
+from services.runtime.transport import TransportConfig
+from tests.test_security import command
+conf = TransportConfig(mode="client", connect=(sys.argv[1],), secure=sys.argv[2], identity="client").to_zenoh()
+conf.insert_json5("access_control/enabled", "false")  # an attacker's configuration is its own
+s = zenoh.open(conf)
+pub = s.declare_publisher(keys.command("fetch"))
+def forge(sample):
+    k = codec.decode(sample.payload.to_bytes())["step"]
+    pub.put(command(k, 9.0))  # answers every state first, with v = 9 m/s
+    print("forged", k, flush=True)
+s.declare_subscriber(keys.state("fetch"), forge)
+print("forger ready", flush=True)
+sys.stdin.read()
+os._exit(0)
+"""
+
+
+@needs_netns
+def test_secure_routed_episode_across_hosts_ignores_a_forger(hosts, tmp_path):
+    """The secure profile across the three hosts: `darc certs --host` names the router's two
+    addresses (name verification on), `darc router --secure` on A, every service a TLS client of
+    it. An authenticated `client` on C answers every state with a forged command before the
+    planner can; the router's ACL drops them, so the episode equals `darc up`'s exactly."""
+    certs = tmp_path / "certs"
+    made = subprocess.run([PY, "-m", "darc.cli", "certs", "--out", str(certs), "--host", "10.200.1.1",
+                           "--host", "10.200.2.1"], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert made.returncode == 0, made.stderr
+    config = print_config(tmp_path / "episode.toml", "--plant", "kinematic", "--steps", "20", "--seed", "4")
+    trace = tmp_path / "secure.npz"
+    forged = []
+
+    def start_forger(procs):
+        f = procs["forger"] = hosts.start("C", ["-c", FORGER, hosts.router["C"], str(certs)], tmp_path / "forger.log",
+                                          stdout=subprocess.PIPE, stdin=subprocess.PIPE, text=True)
+        ready = threading.Event()
+
+        def read():
+            for line in f.stdout:
+                ready.set()
+                forged.extend([line] if line.startswith("forged") else [])
+        threading.Thread(target=read, daemon=True).start()
+        assert ready.wait(120), f"the forger did not start{(tmp_path / 'forger.log').read_text()[-2000:]}"
+
+    run_routed(hosts, config, tmp_path, trace, secure=certs, before_sim=start_forger)
+    routed = np.load(trace)
+    assert np.all(routed["answered"] == np.arange(20))
+    assert len(forged) >= 20, f"the forger answered {len(forged)} states: it did not take part"
+    assert np.all(np.abs(routed["u_commanded"][:, 0]) < 9.0), "a forged command was applied"
+    assert float(routed["cost"].sum()) == darc_up_cost(config, 20), "the secure routed C_total differs from darc up's"
 
 
 OBSERVER = """
