@@ -325,17 +325,36 @@ def test_latest_only_subscription_hands_over_the_newest_sample():
     def slow(msg):
         seen.append(msg["step"])
         first.set()
-        release.wait(10.0)
+        release.wait(60.0)
+
+    # Zenoh runs each subscriber's callback on its own thread, so no other subscriber (nor a
+    # marker on another key) can tell when this one has had a sample: the test counts the
+    # latest-only subscription's own callbacks instead, through a wrapped session
+    arrived, cv = [0], threading.Condition()
+
+    class Counting:
+        def __init__(self, session):
+            self._s = session
+
+        def __getattr__(self, name):
+            return getattr(self._s, name)
+
+        def declare_subscriber(self, key, callback):
+            def counted(sample):
+                callback(sample)
+                with cv:
+                    arrived[0] += 1
+                    cv.notify_all()
+            return self._s.declare_subscriber(key, counted)
 
     with Service("planner", "fetch", TransportConfig(listen=(loopback(base),))) as svc:
+        session, svc.session = svc.session, Counting(svc.session)
         svc.subscribe("darc/fetch/test/state", "human_pose", slow, latest_only=True)
-        marker = threading.Event()  # on the same link after the samples: they have all arrived
-        svc.session.declare_subscriber("darc/fetch/test/marker", lambda _sample: marker.set())
+        svc.session = session
         with zenoh.open(TransportConfig(connect=(loopback(base),)).to_zenoh()) as s:
-            pub = s.declare_publisher("darc/fetch/test/state")
+            # BLOCK: none of the samples is dropped on its way (DROP, the default, may be)
+            pub = s.declare_publisher("darc/fetch/test/state", congestion_control=zenoh.CongestionControl.BLOCK)
             matched(pub, 30, "the latest-only subscriber")
-            mark = s.declare_publisher("darc/fetch/test/marker")
-            matched(mark, 30, "the marker subscriber")
 
             def put(k):
                 pub.put(codec.encode({"v": 1, "kind": "human_pose", "step": k, "t": 0.0, "pose": np.zeros(6)}))
@@ -345,10 +364,10 @@ def test_latest_only_subscription_hands_over_the_newest_sample():
             for k in range(1, 11):  # the handler is busy with step 0 meanwhile
                 put(k)
             pub.put(b"\x93not a map")  # rejected by its own reason, not as superseded
-            mark.put(b"")
-            assert marker.wait(10.0)
+            with cv:
+                assert cv.wait_for(lambda: arrived[0] == 12, 30), f"{arrived[0]} of 12 samples arrived"
             release.set()
-            until(lambda: svc.health()["rejected"] >= 10, 10, "the 10 older samples checked")
+            until(lambda: svc.health()["rejected"] >= 10, 60, "the 10 older samples checked")
         health = svc.health()
     assert seen == [0, 10]
     assert health["rejected_by_reason"] == {"superseded": 9.0, "decode": 1.0}
