@@ -17,7 +17,7 @@ import gc
 import os
 import sys
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 SWITCH_INTERVAL_S = 0.0005
 """The interpreter's thread switch interval under :class:`Scheduling` ``switch_interval``: a
@@ -35,19 +35,28 @@ def pin_one_core() -> bool:
 
 
 @dataclass(frozen=True)
-class Scheduling:
-    """rt_priority : SCHED_FIFO priority 1..99 (0: the normal time-sharing policy).
-    nice : nice level -20..19 (applied under the normal policy, or when SCHED_FIFO is refused).
-    cpus : CPUs to run on (empty: all allowed). switch_interval : shorten the GIL switch interval
-    to :data:`SWITCH_INTERVAL_S`. cpu_latency_us : hold a PM QoS request on
-    ``/dev/cpu_dma_latency`` for this many microseconds while the process runs (-1: none; 0:
-    idle CPUs poll instead of halting, so a wake-up costs no idle-state exit; machine-wide)."""
+class _SchedSpec:
+    """The scheduling settings, declared once: :class:`Scheduling` validates them,
+    :class:`SchedFields` carries them in a service's configuration."""
 
     rt_priority: int = 0
     nice: int = 0
     cpus: tuple[int, ...] = ()
     switch_interval: bool = False
     cpu_latency_us: int = -1
+
+
+SCHED_FIELDS = tuple(f.name for f in fields(_SchedSpec))
+
+
+@dataclass(frozen=True)
+class Scheduling(_SchedSpec):
+    """rt_priority : SCHED_FIFO priority 1..99 (0: the normal time-sharing policy).
+    nice : nice level -20..19 (applied under the normal policy, or when SCHED_FIFO is refused).
+    cpus : CPUs to run on (empty: all allowed). switch_interval : shorten the GIL switch interval
+    to :data:`SWITCH_INTERVAL_S`. cpu_latency_us : hold a PM QoS request on
+    ``/dev/cpu_dma_latency`` for this many microseconds while the process runs (-1: none; 0:
+    idle CPUs poll instead of halting, so a wake-up costs no idle-state exit; machine-wide)."""
 
     def __post_init__(self):
         if isinstance(self.rt_priority, bool) or not isinstance(self.rt_priority, int) or not 0 <= self.rt_priority <= 99:
@@ -184,21 +193,16 @@ def demote_this_thread() -> bool:
 
 
 @dataclass(frozen=True)
-class SchedFields:
+class SchedFields(_SchedSpec):
     """The scheduling fields of a control-path service's configuration (a base of its frozen
     dataclass; the service's ``__post_init__`` calls this one's). See :class:`Scheduling`."""
-
-    rt_priority: int = 0
-    nice: int = 0
-    cpus: tuple[int, ...] = ()
-    switch_interval: bool = False
-    cpu_latency_us: int = -1
 
     def __post_init__(self):
         self.scheduling()  # validates, with Scheduling's messages
 
     def scheduling(self) -> Scheduling:
-        return Scheduling(self.rt_priority, self.nice, tuple(self.cpus), bool(self.switch_interval), self.cpu_latency_us)
+        kw = {name: getattr(self, name) for name in SCHED_FIELDS}
+        return Scheduling(**kw | {"cpus": tuple(self.cpus), "switch_interval": bool(self.switch_interval)})
 
 
 def _cpu_list(text: str) -> tuple[int, ...]:
