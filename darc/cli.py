@@ -278,10 +278,14 @@ def _bench_loop(args) -> int:
     res = bench_loop(rate=args.rate, seconds=args.seconds, method=args.method, base_port=args.base_port,
                      generator=args.generator, backend=args.backend, speculate=not args.no_speculate, plant=args.plant,
                      load=args.load, config=args.config, rt_priority=args.rt_priority, nice=args.nice, cpus=args.cpus,
-                     switch_interval=args.switch_interval, cpu_latency_us=args.cpu_latency_us)
+                     switch_interval=args.switch_interval, cpu_latency_us=args.cpu_latency_us,
+                     stalls=not args.no_stall_monitor)
+    st = res.get("stalls")
+    stalls = "" if not st else (f"; machine stalls (monitor at {st['policy']}): {st['late_half_period']} >= half a "
+                                f"period, {st['late_period']} >= a period, longest {st['max_ms']:.1f} ms")
     print(json.dumps(res) if args.json else
           f"{res['rate_hz']:g} Hz, {res['steps']} steps, load {res['load']}: missed {res['missed']}, state->command "
-          f"p50 {res['p50_ms']:.2f} ms, p99 {res['p99_ms']:.2f} ms (load average {res['loadavg_1min']})")
+          f"p50 {res['p50_ms']:.2f} ms, p99 {res['p99_ms']:.2f} ms (load average {res['loadavg_1min']}){stalls}")
     return 0 if res.get("ok", True) else 1
 
 
@@ -354,6 +358,9 @@ def add_bench_args(b: argparse.ArgumentParser) -> None:
     lo.add_argument("--load", type=int, default=0, metavar="N",
                     help="N busy-loop processes at normal priority beside the services for the whole run (default 0)")
     lo.add_argument("--config", default=None, metavar="FILE", help="a darc up --config file for the services")
+    lo.add_argument("--no-stall-monitor", action="store_true",
+                    help="no stall monitor beside the services (default: one, at SCHED_FIFO 50 when permitted, "
+                         "reports the machine's own late wake-ups as 'stalls')")
     add_sched_args(lo)
     lo.set_defaults(func=_bench_loop)
     ld = sub.add_parser("plan-load", help="concurrent clients querying the plan queryable at a fixed total rate")

@@ -186,16 +186,19 @@ def up_namespace(**kw) -> argparse.Namespace:
 
 def bench_loop(rate: float = 100.0, seconds: float = 60.0, method: str = "PO-HU", base_port: int = 7450,
                generator: str = "nullspace", backend: str = "nominal", speculate: bool = True,
-               plant: str = "physics", load: int = 0, config: str | None = None, **sched) -> dict:
+               plant: str = "physics", load: int = 0, config: str | None = None, stalls: bool = True, **sched) -> dict:
     """All services as processes, realtime simulator at ``rate``: state published -> command
     received latency and missed steps (``darc bench loop``). ``load`` busy processes at normal
     priority run beside them for the whole run; ``sched``: the control path's ``rt_priority``,
     ``nice``, ``cpus``, ``switch_interval`` (as ``darc up``); ``config``: a ``darc up --config``
-    file (e.g. ``[planner] candidate_wait = 0.0`` to measure one setting against its default)."""
+    file (e.g. ``[planner] candidate_wait = 0.0`` to measure one setting against its default);
+    ``stalls``: run the stall monitor beside them (:mod:`services.bench.stalls`), the machine's
+    own late wake-ups in the result's ``stalls``."""
     import contextlib
     import io
 
     from services.bench.load import busy_load
+    from services.bench.stalls import stall_monitor
 
     steps = int(round(rate * seconds))
     a = up_namespace(clock="realtime", rate=rate, steps=steps, method=method, base_port=base_port, json=True,
@@ -203,13 +206,17 @@ def bench_loop(rate: float = 100.0, seconds: float = 60.0, method: str = "PO-HU"
                      generator=generator, backend=backend, speculate=speculate, plant=plant, timeout=seconds * 3 + 120,
                      config=config,
                      **{k: v for k, v in sched.items() if v is not None and v is not False})
-    buf = io.StringIO()
-    with busy_load(load, seconds * 3 + 180), contextlib.redirect_stdout(buf):
+    buf, limit = io.StringIO(), seconds * 3 + 180
+    with contextlib.ExitStack() as stack:
+        mon = stack.enter_context(stall_monitor(limit)) if stalls else None
+        stack.enter_context(busy_load(load, limit))
+        stack.enter_context(contextlib.redirect_stdout(buf))
         code = run(a)
     load_avg = os.getloadavg()[0]
     head = {"rate_hz": rate, "load": load, "loadavg_1min": round(load_avg, 2), "plant": plant, "method": method,
             "generator": generator, "backend": backend, "speculate": speculate,
-            "sched": {k: v for k, v in sched.items() if v is not None and v is not False}, "config": config}
+            "sched": {k: v for k, v in sched.items() if v is not None and v is not False}, "config": config,
+            "stalls": _stall_summary(mon, 1.0 / rate)}
     if code != 0:
         return {**head, "steps": 0, "missed": steps, "p50_ms": float("nan"), "p99_ms": float("nan"),
                 "ok": False, "error": f"darc up exited {code}"}
@@ -218,6 +225,20 @@ def bench_loop(rate: float = 100.0, seconds: float = 60.0, method: str = "PO-HU"
             "p99_ms": res.get("latency_p99_ms"),
             "late_candidate_steps": res.get("late_candidate_steps"), "degraded_steps": res.get("degraded_steps"),
             "total_cost": res.get("total_cost"), "planner_timings_ms": res.get("planner_timings_ms", {}), "ok": True}
+
+
+def _stall_summary(mon, period_s: float) -> dict | None:
+    """The stall monitor's report against the control period (None without a monitor): its
+    policy, counts (:func:`services.bench.stalls.summarise`) and the ten longest stalls."""
+    if mon is None:
+        return None
+    from services.bench.stalls import summarise
+
+    r = mon.report
+    late = [e[1] for e in r["events"]]
+    longest = sorted(r["events"], key=lambda e: -e[1])[:10]
+    return {"policy": r["policy"], "late_listed": len(late), **summarise(late, r["wakeups"], r["seconds"], period_s),
+            "longest": [{"at_s": round(t, 3), "late_ms": round(x * 1e3, 3)} for t, x in longest]}
 
 
 def run_bridge(a: argparse.Namespace, la: "Launcher") -> int:

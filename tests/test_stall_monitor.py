@@ -1,0 +1,42 @@
+"""The stall monitor beside ``darc bench loop`` (services/bench/stalls.py): its counts in closed
+form, and a stall it is given (the process stopped by SIGSTOP) found at its length."""
+
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from services.bench.stalls import stall_monitor, summarise
+
+
+def test_summarise_counts_against_the_period():
+    late = np.array([0.0012, 0.006, 0.011, 0.05, 0.0004])
+    s = summarise(late, wakeups=1000, seconds=1.0, period_s=0.01)
+    assert (s["late_1ms"], s["late_half_period"], s["late_period"]) == (4, 3, 2)
+    assert s["max_ms"] == pytest.approx(50.0)
+    assert s["stalled_ms"] == pytest.approx(68.6)
+    assert summarise(np.zeros(0), 10, 0.01, 0.01)["max_ms"] == 0.0
+
+
+def test_a_stopped_monitor_reports_the_stall_at_its_length():
+    with stall_monitor(60) as mon:
+        assert mon.policy.startswith(("fifo", "normal"))
+        os.kill(mon.proc.pid, signal.SIGSTOP)
+        t0 = time.monotonic()
+        time.sleep(0.25)  # the stall given to the monitor (not a wait for an event)
+        os.kill(mon.proc.pid, signal.SIGCONT)
+        stopped = time.monotonic() - t0
+    r = mon.report
+    assert r["late"] >= 1 and r["wakeups"] > 0
+    longest = max(e[1] for e in r["events"])
+    # it cannot have woken before SIGCONT, and its tick came at most one interval after SIGSTOP
+    assert longest >= stopped - 0.002 - r["interval_s"], (longest, stopped)
+    assert longest <= r["seconds"]
+
+
+def test_bad_arguments_are_refused():
+    with pytest.raises(ValueError, match="expected max_seconds"):
+        with stall_monitor(0):
+            pass
