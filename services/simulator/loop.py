@@ -15,7 +15,10 @@ and, from any thread, ``loop.receive(cmd)`` for every command that arrives. Cloc
 - ``realtime``: each tick applies the newest command if it is fresh by step and by time: it
   answers the current state k or the one before it (k - 1, one period older; ``FRESH_STEPS``)
   and arrived within 2 periods; otherwise zero velocity (deadman). A step whose own answer had
-  not arrived by its tick is counted missed, whatever was applied. After a partition the newest
+  not arrived by its tick is counted missed, whatever was applied. When step k's own answer
+  arrives before the tick, the service applies it then (:meth:`EpisodeLoop.wait_own_answer`:
+  the same command, held over the same period), so the plant's integration of the period is done
+  when the tick comes and state k + 1 goes out on it. After a partition the newest
   command answers a state seconds old: the robot stays stopped until a command answering a
   current state arrives, and the old ones that the link delivers late are rejected ``stale``.
 
@@ -200,6 +203,19 @@ class EpisodeLoop:
                     return True
             resend()
             again = self._now() + resend_after
+
+    def wait_own_answer(self, until: float, stopping: Callable[[], bool] = lambda: False) -> bool:
+        """Realtime: block until the command answering the current step k is in (True), or the
+        time ``until`` (on ``now``'s clock: the next tick) passes or ``stopping()`` (False).
+        With True, step k can be applied at once: it is the command the tick would apply."""
+        k = self.sim.t
+        with self._cv:
+            while k not in self.received:
+                left = until - self._now()
+                if left <= 0 or stopping():
+                    return False
+                self._cv.wait(min(left, 0.1))
+            return True
 
     # ------------------------------------------------------------------ the step
     def decide(self) -> dict | None:

@@ -139,15 +139,23 @@ def state_msg(obs: Observation, torso: float) -> dict:
 
 def run_loop(svc: Service, loop: EpisodeLoop, publish: Callable[[Observation], None], period: float) -> None:
     """Step ``loop`` to the end (or until the service stops), publishing every observation and,
-    at the end, the end state T with the cost of the last step."""
+    at the end, the end state T with the cost of the last step. Realtime: state k + 1 is published
+    on its tick; step k is applied when its own command arrives, if that is before the tick
+    (the plant's integration, 1.6 ms for the physics plant, then takes none of the next period),
+    else at the tick with whatever the tick decides."""
     next_tick = time.monotonic()
     while not loop.done and not svc.stopping:
         obs = loop.observe()
         publish(obs)
         if loop.clock == "lockstep":  # a step lost before a peer's subscription was in place is sent again
             loop.wait_answer(lambda: svc.stopping, resend=lambda: publish(obs))
-        else:
+        else:  # realtime: the period is integrated as soon as its own command is in, not after the tick
+            early = loop.wait_own_answer(next_tick + period, lambda: svc.stopping)
+            if early and not svc.stopping:
+                loop.advance()
             next_tick = svc.wait_tick(next_tick, period)
+            if early:
+                continue
         if svc.stopping:
             return
         loop.advance()
