@@ -282,7 +282,9 @@ def _bench_loop(args) -> int:
                      stalls=not args.no_stall_monitor)
     st = res.get("stalls")
     stalls = "" if not st else (f"; machine stalls (monitor at {st['policy']}): {st['late_half_period']} >= half a "
-                                f"period, {st['late_period']} >= a period, longest {st['max_ms']:.1f} ms")
+                                f"period, {st['late_period']} >= a period, longest {st['max_ms']:.1f} ms; "
+                                f"{st['missed_with_stall_half_period']} of the {st['missed_listed']} missed steps listed "
+                                f"had one >= half a period in their window")
     print(json.dumps(res) if args.json else
           f"{res['rate_hz']:g} Hz, {res['steps']} steps, load {res['load']}: missed {res['missed']}, state->command "
           f"p50 {res['p50_ms']:.2f} ms, p99 {res['p99_ms']:.2f} ms (load average {res['loadavg_1min']}){stalls}")

@@ -179,6 +179,8 @@ SCHEMAS: dict[str, tuple[Field, ...]] = {
         F("done", "bool", doc="false for a progress report, true at the end"),
         F("contacts", "map", required=False,
           doc="physics plant: contacts counted (self, ground, self_periods, ground_periods, support_lost)"),
+        F("late", "f64", ("L", 3), required=False,
+          doc="realtime: the first 50 missed steps, one row each: [step, published (s, the simulator host's monotonic clock), state -> command latency (ms; -1: never answered)]"),
     ),
     "error": (
         F("error", "str", doc="what was wrong"),

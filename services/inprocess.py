@@ -93,7 +93,7 @@ def episode_summary(cfg: EpisodeConfig, res: EpisodeResult, wall_s: float) -> di
                    seed=cfg.seed, eta=pc.eta, H=pc.H, q_weight=pc.q_weight, steps=s["steps"], total_cost=s["total_cost"],
                    tracking_error_m=s["tracking_error_m"], saturated_steps=s["saturated_steps"],
                    exceeded_steps=s["exceeded_steps"], missed_steps=s["missed_steps"], degraded_steps=0,
-                   late_candidate_steps=0,
+                   late_candidate_steps=0, missed_at=[],
                    plan_p50_ms=s["plan_p50_ms"], plan_p99_ms=s["plan_p99_ms"], latency_p50_ms=None, latency_p99_ms=None,
                    planner_timings_ms={"total": {"p50": round(s["plan_p50_ms"], 3), "p99": round(s["plan_p99_ms"], 3)}},
                    contacts=None, exit_codes={}, wall_s=wall_s)

@@ -216,29 +216,35 @@ def bench_loop(rate: float = 100.0, seconds: float = 60.0, method: str = "PO-HU"
     head = {"rate_hz": rate, "load": load, "loadavg_1min": round(load_avg, 2), "plant": plant, "method": method,
             "generator": generator, "backend": backend, "speculate": speculate,
             "sched": {k: v for k, v in sched.items() if v is not None and v is not False}, "config": config,
-            "stalls": _stall_summary(mon, 1.0 / rate)}
+            "stalls": None}
+    res = json.loads(buf.getvalue()) if code == 0 else {"missed_at": []}
+    head["stalls"] = _stall_summary(mon, 1.0 / rate, res["missed_at"])
     if code != 0:
         return {**head, "steps": 0, "missed": steps, "p50_ms": float("nan"), "p99_ms": float("nan"),
                 "ok": False, "error": f"darc up exited {code}"}
-    res = json.loads(buf.getvalue())
-    return {**head, "steps": res["steps"], "missed": res["missed_steps"], "p50_ms": res.get("latency_p50_ms"),
+    return {**head, "steps": res["steps"], "missed": res["missed_steps"], "missed_at": res["missed_at"], "p50_ms": res.get("latency_p50_ms"),
             "p99_ms": res.get("latency_p99_ms"),
             "late_candidate_steps": res.get("late_candidate_steps"), "degraded_steps": res.get("degraded_steps"),
             "total_cost": res.get("total_cost"), "planner_timings_ms": res.get("planner_timings_ms", {}), "ok": True}
 
 
-def _stall_summary(mon, period_s: float) -> dict | None:
+def _stall_summary(mon, period_s: float, missed_at: list[dict]) -> dict | None:
     """The stall monitor's report against the control period (None without a monitor): its
-    policy, counts (:func:`services.bench.stalls.summarise`) and the ten longest stalls."""
+    policy, counts (:func:`services.bench.stalls.summarise`), the ten longest stalls (s after
+    the monitor's start) and, for each missed step listed, the longest stall in its window."""
     if mon is None:
         return None
-    from services.bench.stalls import summarise
+    from services.bench.stalls import in_windows, summarise
 
     r = mon.report
-    late = [e[1] for e in r["events"]]
-    longest = sorted(r["events"], key=lambda e: -e[1])[:10]
-    return {"policy": r["policy"], "late_listed": len(late), **summarise(late, r["wakeups"], r["seconds"], period_s),
-            "longest": [{"at_s": round(t, 3), "late_ms": round(x * 1e3, 3)} for t, x in longest]}
+    ev = np.asarray(r["events"], dtype=float).reshape(-1, 2)
+    longest = ev[np.argsort(-ev[:, 1])][:10]
+    pub = [m["published_s"] for m in missed_at]
+    inside = in_windows(pub, ev, period_s) if pub else np.zeros(0)
+    return {"policy": r["policy"], "late_listed": len(ev), **summarise(ev[:, 1], r["wakeups"], r["seconds"], period_s),
+            "longest": [{"at_s": round(t - r["start"], 3), "late_ms": round(x * 1e3, 3)} for t, x in longest],
+            "missed_listed": len(pub), "missed_with_stall_half_period": int(np.sum(inside >= period_s / 2)),
+            "missed_stall_ms": [round(float(x) * 1e3, 3) for x in inside]}
 
 
 def run_bridge(a: argparse.Namespace, la: "Launcher") -> int:
@@ -348,6 +354,14 @@ def viz_finish(la: Launcher) -> None:
         log.warning("viz still recording %.0f s after the episode: stopping it", VIZ_FINISH_S)
 
 
+def _missed_at(late) -> list[dict]:
+    """The episode report's ``late`` rows (L, 3) as the summary's ``missed_at``."""
+    if late is None:
+        return []
+    return [{"step": int(k), "published_s": float(t), "latency_ms": None if ms < 0 else round(float(ms), 3)}
+            for k, t, ms in np.asarray(late, dtype=float).reshape(-1, 3)]
+
+
 def _report(a: argparse.Namespace, la: Launcher, w: _Watch, wall: float, codes: dict) -> dict:
     """Print the episode summary (the keys of ``darc run --json``: services/domain/summary.py)."""
     from services.domain.summary import cell_name, episode_summary, summary_lines
@@ -362,7 +376,7 @@ def _report(a: argparse.Namespace, la: Launcher, w: _Watch, wall: float, codes: 
                           eta=sim.eta, H=pl.H, q_weight=pl.q_weight, steps=r["steps"], total_cost=r["total_cost"],
                           tracking_error_m=r["tracking_error"], saturated_steps=r["saturated_steps"],
                           exceeded_steps=None, missed_steps=r["missed"], degraded_steps=r.get("degraded_steps", 0),
-                          late_candidate_steps=w.late,
+                          late_candidate_steps=w.late, missed_at=_missed_at(r.get("late")),
                           plan_p50_ms=float(np.median(total)), plan_p99_ms=float(np.percentile(total, 99)),
                           latency_p50_ms=r.get("latency_p50_ms"), latency_p99_ms=r.get("latency_p99_ms"),
                           planner_timings_ms=timings, contacts=r.get("contacts"), exit_codes=codes, wall_s=wall)

@@ -117,6 +117,11 @@ def test_realtime_deadman_after_two_periods_and_late_answers_count_missed():
     # the simulator's log line names them: step 2 answered 300 ms after its state, 1 and 3 never
     assert loop.late_at == [1, 2, 3]
     assert loop.describe_late() == "1 (never), 2 (300.0 ms), 3 (never)"
+    # and the report carries them: [step, published, ms or -1], valid on the wire
+    np.testing.assert_allclose(s["late"], [[1, 0.25, -1.0], [2, 0.5, 300.0], [3, 0.75, -1.0]])
+    from proto import codec
+
+    assert codec.decode(codec.encode({"v": 1, "kind": "episode", **s}), "episode")["late"].shape == (3, 3)
 
 
 def test_latency_figures_from_injected_times():

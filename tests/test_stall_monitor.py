@@ -40,3 +40,17 @@ def test_bad_arguments_are_refused():
     with pytest.raises(ValueError, match="expected max_seconds"):
         with stall_monitor(0):
             pass
+
+
+def test_in_windows_finds_the_longest_stall_overlapping_each_step():
+    from services.bench.stalls import in_windows
+
+    events = np.array([[1.000, 0.004], [1.0305, 0.012], [2.0, 0.002]])  # [tick, s late]
+    published = np.array([0.990, 1.020, 1.045, 1.5, 1.999])  # period 10 ms
+    got = in_windows(published, events, 0.01)
+    # 0.990: [0.990, 1.000) ends as the first stall starts -> none; 1.020: the second starts at
+    # 1.0305 > 1.030 -> none; 1.045: inside the second (1.0305..1.0425)? no, it ended -> none
+    np.testing.assert_allclose(got, [0.0, 0.0, 0.0, 0.0, 0.002])
+    got = in_windows(np.array([0.995, 1.025, 1.035]), events, 0.01)
+    np.testing.assert_allclose(got, [0.004, 0.012, 0.012])
+    assert in_windows(np.array([1.0]), np.zeros((0, 2)), 0.01).tolist() == [0.0]

@@ -54,9 +54,10 @@ while not stop and tick < deadline and os.getppid() == parent:
     if woke - tick >= threshold:
         late_count += 1
         if len(events) < cap:
-            events.append((tick - start, woke - tick))
+            events.append((tick, woke - tick))
         tick = woke  # the ticks slept through are not counted again
-print(json.dumps({"policy": policy, "interval_s": interval, "threshold_s": threshold, "seconds": time.monotonic() - start,
+print(json.dumps({"policy": policy, "interval_s": interval, "threshold_s": threshold, "start": start,
+                  "seconds": time.monotonic() - start,
                   "wakeups": wakeups, "late": late_count, "events": events}), flush=True)
 """
 
@@ -80,12 +81,25 @@ def summarise(late_s: np.ndarray, wakeups: int, seconds: float, period_s: float)
             "stalled_ms": round(float(late_s.sum()) * 1e3, 3)}
 
 
+def in_windows(published_s: np.ndarray, events: np.ndarray, period_s: float) -> np.ndarray:
+    """The longest stall inside each step's window: published_s (m,) the times its states went
+    out, events (n, 2) [tick, s late] (the stall lasts from tick to tick + late, same clock);
+    -> (m,) the longest lateness of a stall overlapping [published, published + period], 0 for
+    none."""
+    p = np.asarray(published_s, dtype=float)[:, None]
+    ev = np.asarray(events, dtype=float).reshape(-1, 2)
+    start, late = ev[:, 0][None], ev[:, 1][None]
+    overlap = (start < p + period_s) & (start + late > p)
+    return np.where(overlap, late, 0.0).max(axis=1, initial=0.0)
+
+
 @contextlib.contextmanager
 def stall_monitor(max_seconds: float, priority: int = MONITOR_PRIORITY, interval_s: float = INTERVAL_S,
                   threshold_s: float = THRESHOLD_S) -> Iterator[StallMonitor]:
     """The monitor for the duration of the ``with`` block (at most ``max_seconds``); returns
-    once the child runs. On exit, ``report`` holds its output: ``policy``, ``wakeups``,
-    ``late`` (count), ``events`` [(s since start, s late)] (the first :data:`MAX_EVENTS`)."""
+    once the child runs. On exit, ``report`` holds its output: ``policy``, ``start`` and
+    ``seconds`` (``time.monotonic``: the clock every process on this host shares), ``wakeups``,
+    ``late`` (count), ``events`` [(tick, s late)] (the first :data:`MAX_EVENTS`)."""
     if not (max_seconds > 0 and interval_s > 0 and threshold_s > 0):
         raise ValueError(f"stall monitor: expected max_seconds, interval_s, threshold_s > 0 but found "
                          f"{max_seconds}, {interval_s}, {threshold_s}")

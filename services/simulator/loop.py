@@ -285,10 +285,19 @@ class EpisodeLoop:
             return ", ".join(f"{k} ({(self.received[k] - self.published[k]) * 1e3:.1f} ms)"
                              if k in self.received and k in self.published else f"{k} (never)" for k in self.late_at)
 
+    def late_rows(self) -> np.ndarray:
+        """(L, 3) the missed realtime steps of :attr:`late_at`: [step, published (s, ``now``'s
+        clock; -1 if never published), state -> command ms or -1 when no command answered it]."""
+        with self._cv:
+            rows = [(k, self.published.get(k, -1.0),
+                     (self.received[k] - self.published[k]) * 1e3 if k in self.received and k in self.published else -1.0)
+                    for k in self.late_at]
+        return np.array(rows, dtype=float).reshape(-1, 3)
+
     def summary(self) -> dict:
         """The ``episode`` report: scenario, seed, steps, total_cost, tracking_error,
-        saturated_steps, missed, degraded_steps, done; method and latency_p50_ms /
-        latency_p99_ms when known."""
+        saturated_steps, missed, degraded_steps, done; method, latency_p50_ms /
+        latency_p99_ms when known; ``late`` (:meth:`late_rows`) when a realtime step was missed."""
         sim = self.sim
         out = {"scenario": sim.cfg.scenario, "seed": sim.cfg.seed, "steps": sim.t, "total_cost": sim.total_cost(),
                "tracking_error": sim.tracking_error(), "saturated_steps": sim.saturated,
@@ -296,6 +305,8 @@ class EpisodeLoop:
                "degraded_steps": self.degraded, "done": sim.done}
         if self.method:
             out["method"] = self.method
+        if self.late_at:
+            out["late"] = self.late_rows()
         lat = self.latencies_ms()
         if len(lat):
             out["latency_p50_ms"] = float(np.median(lat))
