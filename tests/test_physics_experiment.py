@@ -110,3 +110,19 @@ def test_report_only_runs_nothing(tmp_path, capsys):
     assert physics.main(argv) == 1  # nothing cached: a one-line error, no episode run
     assert "expected at least seed 0" in capsys.readouterr().err
     assert not (tmp_path / "cache.jsonl").exists() or not (tmp_path / "cache.jsonl").read_text()
+
+
+def test_the_main_report_embeds_the_physics_run(tmp_path):
+    """experiments/table3's REPORT.md carries the physics plant's tables when <out>/physics holds
+    a run (one heading level down), and nothing without one."""
+    from experiments.table3.render import _physics
+
+    assert _physics(tmp_path) == [] and _physics(None) == []
+    done = fake_cache(3, 5)
+    results = {v: physics.summarise(done, 3, 5, v) for v in physics.VARIANTS}
+    (tmp_path / "physics").mkdir()
+    (tmp_path / "physics" / "results.json").write_text(json.dumps({"variants": results, "runs": {}}))
+    text = "\n".join(_physics(tmp_path))
+    assert text.startswith("## On the physics plant")
+    assert "### Table 4: PO-HU mean tracking error" in text and "\n## Table 4" not in text
+    assert "| A_N/1500/0.3 | darc |" in text and "| A_N/1500/0.3 | paper |" in text

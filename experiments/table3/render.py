@@ -114,6 +114,7 @@ def render(res: dict, out: Path | None = None) -> str:
     if "timing" in res:
         L += _timing(res["timing"], res["meta"])
     L += _supplement(res, out)
+    L += _physics(out)
     L.append("## Figures\n")
     for f in res.get("figures", []):
         L.append(f"- `{Path(f).name}`")
@@ -440,6 +441,22 @@ def _timing(tm: dict, meta: dict) -> list[str]:
              f"episodes of the grid run, both variants and Table 4 included). Table 4 adds "
              f"{tm['projected_full_table4_extra_episodes']} episodes (H = 1, 6 and H = 8 for P / 4 for N).\n")
     return L
+
+
+def _physics(out: Path | None) -> list[str]:
+    """The physics plant's Tables 3 and 4 when ``<out>/physics`` holds a ``darc experiment
+    physics`` run: its own report (experiments/physics.py), one heading level down."""
+    f = out / "physics" / "results.json" if out else None
+    if not f or not f.exists():
+        return []
+    from experiments import physics
+
+    res = json.loads(f.read_text())
+    if not res.get("variants"):
+        return []
+    body = physics.render(res["variants"], res.get("runs", {})).splitlines()[1:]
+    return ["## On the physics plant\n", "From `physics/results.json` (`darc experiment physics --variant darc` and "
+            "`--variant paper`; full report in `physics/REPORT.md`).", *("#" + x if x.startswith("## ") else x for x in body)]
 
 
 def _supplement(res: dict, out: Path | None) -> list[str]:
