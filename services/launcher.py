@@ -277,6 +277,7 @@ class _Watch:
         self.done = threading.Event()
         self.result: dict = {}
         self.timings: dict[str, list[float]] = {}
+        self.by_step: dict[int, dict] = {}  # step -> the planner's timings of its first command
         self.steps = steps
         self.late = 0  # commands planned without their (late) candidate set
         transport = TransportConfig(listen=(loopback(a.base_port + OFFSET["launcher"]),),
@@ -303,6 +304,7 @@ class _Watch:
             return
         for name, ms in msg.get("timings", {}).items():
             self.timings.setdefault(name, []).append(ms)
+        self.by_step.setdefault(int(msg["step"]), dict(msg.get("timings", {})))
         if msg.get("note", "").startswith(LATE_CANDIDATES) or f"; {LATE_CANDIDATES}" in msg.get("note", ""):
             self.late += 1
 
@@ -354,11 +356,13 @@ def viz_finish(la: Launcher) -> None:
         log.warning("viz still recording %.0f s after the episode: stopping it", VIZ_FINISH_S)
 
 
-def _missed_at(late) -> list[dict]:
-    """The episode report's ``late`` rows (L, 3) as the summary's ``missed_at``."""
+def _missed_at(late, by_step: dict[int, dict]) -> list[dict]:
+    """The episode report's ``late`` rows (L, 3) as the summary's ``missed_at``, each with the
+    planner's timings of the command that answered it (``planner_ms``, None: none arrived)."""
     if late is None:
         return []
-    return [{"step": int(k), "published_s": float(t), "latency_ms": None if ms < 0 else round(float(ms), 3)}
+    return [{"step": int(k), "published_s": float(t), "latency_ms": None if ms < 0 else round(float(ms), 3),
+             "planner_ms": by_step.get(int(k))}
             for k, t, ms in np.asarray(late, dtype=float).reshape(-1, 3)]
 
 
@@ -376,7 +380,7 @@ def _report(a: argparse.Namespace, la: Launcher, w: _Watch, wall: float, codes: 
                           eta=sim.eta, H=pl.H, q_weight=pl.q_weight, steps=r["steps"], total_cost=r["total_cost"],
                           tracking_error_m=r["tracking_error"], saturated_steps=r["saturated_steps"],
                           exceeded_steps=None, missed_steps=r["missed"], degraded_steps=r.get("degraded_steps", 0),
-                          late_candidate_steps=w.late, missed_at=_missed_at(r.get("late")),
+                          late_candidate_steps=w.late, missed_at=_missed_at(r.get("late"), w.by_step),
                           plan_p50_ms=float(np.median(total)), plan_p99_ms=float(np.percentile(total, 99)),
                           latency_p50_ms=r.get("latency_p50_ms"), latency_p99_ms=r.get("latency_p99_ms"),
                           planner_timings_ms=timings, contacts=r.get("contacts"), exit_codes=codes, wall_s=wall)

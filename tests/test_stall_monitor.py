@@ -54,3 +54,13 @@ def test_in_windows_finds_the_longest_stall_overlapping_each_step():
     got = in_windows(np.array([0.995, 1.025, 1.035]), events, 0.01)
     np.testing.assert_allclose(got, [0.004, 0.012, 0.012])
     assert in_windows(np.array([1.0]), np.zeros((0, 2)), 0.01).tolist() == [0.0]
+
+
+def test_missed_steps_carry_their_latency_and_the_planner_timings_of_their_command():
+    from services.launcher import _missed_at
+
+    late = np.array([[4, 10.0, -1.0], [7, 10.3, 6.25]])
+    got = _missed_at(late, {7: {"total": 0.9, "evaluate": 0.4}, 8: {"total": 0.5}})
+    assert got == [{"step": 4, "published_s": 10.0, "latency_ms": None, "planner_ms": None},
+                   {"step": 7, "published_s": 10.3, "latency_ms": 6.25, "planner_ms": {"total": 0.9, "evaluate": 0.4}}]
+    assert _missed_at(None, {}) == []

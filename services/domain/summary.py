@@ -31,7 +31,8 @@ SUMMARY_FIELDS: dict[str, str] = {
     "degraded_steps": "steps whose command was marked degraded (no sampler or predictor); darc run: 0",
     "late_candidate_steps": "darc up realtime: commands planned on the current configuration because the candidate "
                             "set was late (the planner's candidate_wait); else 0",
-    "missed_at": "darc up realtime: the first 50 missed steps, [{step, published_s (monotonic clock), latency_ms (null: never answered)}]; else []",
+    "missed_at": "darc up realtime: the first 50 missed steps, [{step, published_s (monotonic clock), latency_ms "
+                 "(null: never answered), planner_ms (the planner's timings of its command)}]; else []",
     "plan_p50_ms": "the planner's time per step, median (ms)",
     "plan_p99_ms": "the planner's time per step, 99th percentile (ms)",
     "latency_p50_ms": "darc up: state published -> command received, median (ms); darc run: null",
