@@ -166,12 +166,14 @@ def test_choice_does_not_flip_on_identical_inputs(model):
     """The same state and reference plan after plan, each with a fresh candidate draw (sampling
     noise): darc keeps its target unless a new one is better (the carried target is always in
     the set), so the chosen J* never rises and no target left is taken again. The paper's
-    planner, with no memory, flips between draws."""
+    planner, with no memory, flips between draws. (lag_gain 0: a plant that stays put would owe
+    the darc planner all of each command, so the inputs would not be identical to it.)"""
     rng = np.random.default_rng(5)
     win = window(model, 8, rng)
     runs = {}
     for variant in ("darc", "paper"):
-        pl = Planner(PlannerConfig(variant=variant), model=model, generator=NullSpaceGenerator(model, sigma=0.1), seed=7)
+        pl = Planner(PlannerConfig(variant=variant, lag_gain=0.0), model=model,
+                     generator=NullSpaceGenerator(model, sigma=0.1), seed=7)
         chosen, J = [], []
         for _ in range(25):
             res = pl.plan(THETA0, np.zeros(2), win)
@@ -190,7 +192,7 @@ def test_choice_does_not_flip_on_identical_inputs(model):
 def test_carry_over_state_reset_and_stateless_requests(model):
     rng = np.random.default_rng(6)
     win = window(model, 8, rng)
-    pl = make_planner(PlannerConfig(), model, seed=0)
+    pl = make_planner(PlannerConfig(lag_gain=0.0), model, seed=0)  # the same state each plan: nothing owed
     cand = np.vstack([THETA0, same_pose(model, THETA0, 1, rng, sigma=0.3)])
     pl.plan(THETA0, np.zeros(2), win, candidates=cand)
     assert pl.target is None  # explicit candidates (the plan queryable) keep no state
@@ -203,7 +205,7 @@ def test_carry_over_state_reset_and_stateless_requests(model):
     nxt = pl.plan(THETA0, np.zeros(2), win)
     assert np.allclose(nxt.candidates[1], res.theta_bar, atol=1e-9)  # carried: right after theta0
     pl.reset()
-    assert pl.target is None and pl.step == 0
+    assert pl.target is None and pl.last is None and pl.step == 0
 
 
 # ---------------------------------------------------------------------------- episodes
@@ -302,3 +304,37 @@ def test_service_config_passes_the_variant_to_the_planner():
     assert paper == PlannerConfig(variant="paper") and paper.tau == paper.dt and paper.solver == "closed_form"
     with pytest.raises(ValueError, match=r"^variant: expected one of \['darc', 'paper'\] but found 'nope'"):
         PlannerServiceConfig(variant="nope")
+
+
+def test_lag_start_plans_from_the_motion_the_plant_still_owes():
+    """lag_gain (darc 0.5, paper 0): after a plan at step k-1 that commanded u, a state short of
+    theta(k-1) + dt u is moved on by gamma dt (u - achieved rate); the base likewise along its
+    heading. A plant that executed u exactly (the kinematic one) owes nothing: the measured state
+    comes back unchanged, bit for bit."""
+    from services.simulator.plant import make_plant
+
+    model = FetchModel()
+    pl = Planner(PlannerConfig(method="NPO-HU"), model=model)
+    assert pl.config.lag_gain == 0.5 and PlannerConfig(variant="paper").lag_gain == 0.0
+    th_prev, xy_prev = np.array(THETA_GIVEN, dtype=float), np.array([0.2, -0.1])
+    u = np.array([0.3, 0.2, 0.1, -0.1, 0.05, 0.0, 0.1, -0.05, 0.02])
+    pl.step, pl.last = 5, (4, th_prev, xy_prev, u)
+    # half the commanded motion done: half is owed
+    dt = pl.config.dt
+    th = th_prev + 0.5 * dt * u[1:]
+    xy = xy_prev + 0.5 * dt * u[0] * np.array([np.cos(th_prev[0]), np.sin(th_prev[0])])
+    th_hat, xy_hat = pl.lag_start(th, xy)
+    np.testing.assert_allclose(th_hat, th + 0.5 * dt * 0.5 * u[1:], atol=1e-12)
+    np.testing.assert_allclose(xy_hat, xy + 0.25 * dt * u[0] * np.array([np.cos(th[0]), np.sin(th[0])]), atol=1e-12)
+    # not the step after the last plan: nothing changes
+    pl.step = 7
+    assert pl.lag_start(th, xy)[0] is th
+    # the kinematic plant executed it: exactly the measured state
+    plant = make_plant("kinematic", model, dt)
+    s0 = plant.reset(np.array([0.2, -0.1, th_prev[0]]), th_prev[1:])
+    s1 = plant.apply(u)
+    pl.step, pl.last = 1, (0, s0.theta, s0.base[:2], u)
+    got = pl.lag_start(s1.theta, s1.base[:2])
+    assert got[0] is s1.theta and got[1] is s1.base[:2]
+    with pytest.raises(DarcValueError, match=r"lag_gain: expected a value in \[0, 1\] but found 2"):
+        PlannerConfig(lag_gain=2.0)

@@ -98,6 +98,8 @@ class Variant:
     spread : the change is executed a step of ``dtheta dt / tau`` at a time, capped at
         ``transition_speed`` of the velocity limits and refined onto the current end-effector
         pose (:data:`POSE_TOL`); False: ``u_bar = dtheta / tau`` as printed.
+    lag_gain : gamma of :meth:`Planner.lag_start`: plan from the state plus gamma dt times the
+        motion the plant still owes the last command (0: the measured state, as printed).
     """
 
     tau: float | None
@@ -107,17 +109,18 @@ class Variant:
     limit_weight: float
     relinearise: bool
     spread: bool
+    lag_gain: float
 
 
 VARIANTS: dict[str, Variant] = {
     "paper": Variant(tau=None, solver="closed_form", carry_over=False, price="kappa", limit_weight=0.0,
-                     relinearise=False, spread=False),
+                     relinearise=False, spread=False, lag_gain=0.0),
     "darc": Variant(tau=0.5, solver="qp", carry_over=True, price="executed", limit_weight=0.3,
-                    relinearise=False, spread=True),
+                    relinearise=False, spread=True, lag_gain=0.5),
 }
 """The paper's literal method and the product's default (docs/DECISIONS.md, decision 9)."""
 
-VARIANT_FIELDS = ("tau", "solver", "carry_over", "price", "limit_weight", "relinearise", "spread")
+VARIANT_FIELDS = ("tau", "solver", "carry_over", "price", "limit_weight", "relinearise", "spread", "lag_gain")
 """PlannerConfig fields whose None means 'as the variant says'."""
 
 POSE_TOL = 1e-4
@@ -127,6 +130,10 @@ generator's tolerance; the CVAE's refinement lands within 1e-9)."""
 
 FINISH_TOL = 1e-3
 """A transition with at most this much left (rad, max-abs) is finished in one step."""
+
+LAG_TOL = 1e-9
+"""Owed motion (rad/s or m/s, max-abs) below which the plant counts as having executed the last
+command (the kinematic plant's rounding is ~1e-14): the measured state is planned from, bit for bit."""
 
 
 @dataclass(frozen=True)
@@ -177,6 +184,7 @@ class PlannerConfig:
     limit_weight: float | None = None
     relinearise: bool | None = None
     spread: bool | None = None
+    lag_gain: float | None = None
     limit_margin: float = 0.3
     transition_speed: float = 0.5
 
@@ -212,6 +220,8 @@ class PlannerConfig:
                 raise DarcValueError(f"{name}: expected a bool but found {getattr(self, name)!r}")
         if not (np.isfinite(self.limit_weight) and self.limit_weight >= 0):
             raise DarcValueError(f"limit_weight: expected a finite value >= 0 but found {self.limit_weight}")
+        if not (np.isfinite(self.lag_gain) and 0 <= self.lag_gain <= 1):
+            raise DarcValueError(f"lag_gain: expected a value in [0, 1] but found {self.lag_gain}")
         if not (np.isfinite(self.limit_margin) and self.limit_margin > 0):
             raise DarcValueError(f"limit_margin: expected a finite value > 0 but found {self.limit_margin}")
         if not (np.isfinite(self.transition_speed) and 0 < self.transition_speed <= 1):
@@ -364,6 +374,7 @@ class Planner:
         self._fused = FusedEvaluator(self.model) if config.evaluator == "compiled" else None
         self.step = 0
         self.target: np.ndarray | None = None  # theta_bar* of the transition under way (carry_over)
+        self.last: tuple | None = None  # (step, theta0, base_xy, u clipped) of the last stateful plan (lag_gain)
         if self._fused is not None:  # load the compiled kernels now, not on the first plan
             th = np.zeros(NTHETA)
             self.evaluate(th[None], th, np.zeros(2), np.zeros((config.H + 1, NPOSE)))
@@ -389,6 +400,7 @@ class Planner:
         """A new episode: step 0, no transition under way (and the seed, if given)."""
         self.step = 0
         self.target = None
+        self.last = None
         if seed is not None:
             self.seed = int(seed)
 
@@ -489,6 +501,30 @@ class Planner:
         return cand, do_po, note, fallback, True
 
     # ------------------------------------------------------------------ execution
+    def lag_start(self, theta0: np.ndarray, base_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The state to plan from: (theta0 (8,), base_xy (2,)) plus ``lag_gain`` dt times the
+        motion the plant still owes the last command, when the last plan was the step before.
+
+        Owed = the last command (clipped to the limits) minus the rate achieved since (the state
+        difference over dt; the base's along its heading). A plant whose motors lag (the physics
+        plant: wheels under torque limits) has not finished the last command and keeps moving;
+        planning from the measured state alone then commands that motion twice, which made the
+        base's yaw and the shoulder pan oscillate (docs/DECISIONS.md). The kinematic plant owes
+        nothing (below :data:`LAG_TOL`): the inputs come back unchanged.
+        """
+        g, last = self.config.lag_gain, self.last
+        if not g or last is None or last[0] != self.step - 1:
+            return theta0, base_xy
+        step, th_prev, xy_prev, u_prev = last
+        dt = self.config.dt
+        owed = u_prev[1:] - wrapped_delta(theta0, th_prev, self.model) / dt
+        moved = float(np.array([np.cos(th_prev[0]), np.sin(th_prev[0])]) @ (base_xy - xy_prev))  # eq. (2): v along phi(k-1)
+        owed_v = u_prev[0] - moved / dt
+        head = np.array([np.cos(theta0[0]), np.sin(theta0[0])])
+        if max(np.max(np.abs(owed)), abs(owed_v)) <= LAG_TOL:
+            return theta0, base_xy
+        return self.model.clip_theta(theta0 + g * dt * owed), base_xy + g * dt * owed_v * head
+
     def transition(self, theta0: np.ndarray, theta_bar: np.ndarray) -> np.ndarray:
         """u_bar (8,): this step's pose control toward ``theta_bar``.
 
@@ -592,6 +628,9 @@ class Planner:
         theta0 = check_array("theta0", theta0, (NTHETA,))
         base_xy = check_array("base_xy", base_xy, (2,))
         r_window = check_array("r_window", r_window, (cfg.H + 1, NPOSE))
+        measured = (theta0, base_xy)
+        if candidates is None:
+            theta0, base_xy = self.lag_start(theta0, base_xy)
         cand, do_po, note, fallback, stateful = self._candidate_rows(theta0, candidates, pregenerated)
         t1 = time.perf_counter()
         ev = self.evaluate(cand, theta0, base_xy, r_window)
@@ -604,6 +643,9 @@ class Planner:
         if stateful and cfg.carry_over:
             left = wrapped_delta(theta_bar, theta0, self.model) - cfg.dt * u_bar
             self.target = theta_bar if np.max(np.abs(left)) > FINISH_TOL else None
+        if stateful:
+            lim = self.model.limits.u_max
+            self.last = (self.step, measured[0].copy(), measured[1].copy(), np.clip(u, -lim, lim))
         t3 = time.perf_counter()
         self.step += 1
         return PlanResult(
