@@ -334,7 +334,8 @@ def test_lag_start_plans_from_the_motion_the_plant_still_owes():
     s0 = plant.reset(np.array([0.2, -0.1, th_prev[0]]), th_prev[1:])
     s1 = plant.apply(u)
     pl.step, pl.last = 1, (0, s0.theta, s0.base[:2], u)
-    got = pl.lag_start(s1.theta, s1.base[:2])
-    assert got[0] is s1.theta and got[1] is s1.base[:2]
+    th1, xy1 = s1.theta, s1.base[:2]
+    got = pl.lag_start(th1, xy1)
+    assert got[0] is th1 and got[1] is xy1
     with pytest.raises(DarcValueError, match=r"lag_gain: expected a value in \[0, 1\] but found 2"):
         PlannerConfig(lag_gain=2.0)

@@ -18,7 +18,9 @@ pose change"): ``paper`` is Algorithm 1 as printed (tau = dt, c(H) = kappa |thet
 prices a pose change at what eq. (20) charges for executing it, spreads it over several steps
 in the null space within the velocity limits, keeps the previous theta_bar* as a candidate,
 sees the joint limits in the choice of candidate (a per-joint barrier in c(H)) and in the
-tracking (a QP over the velocity and joint-position limits when the closed form would break one).
+tracking (a QP over the velocity and joint-position limits when the closed form would break one),
+and plans from the motion a lagging plant still owes the last command (``lag_gain``,
+:meth:`Planner.lag_start`).
 """
 
 from __future__ import annotations
