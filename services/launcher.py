@@ -215,8 +215,7 @@ def bench_loop(rate: float = 100.0, seconds: float = 60.0, method: str = "PO-HU"
     load_avg = os.getloadavg()[0]
     head = {"rate_hz": rate, "load": load, "loadavg_1min": round(load_avg, 2), "plant": plant, "method": method,
             "generator": generator, "backend": backend, "speculate": speculate,
-            "sched": {k: v for k, v in sched.items() if v is not None and v is not False}, "config": config,
-            "stalls": None}
+            "sched": {k: v for k, v in sched.items() if v is not None and v is not False}, "config": config}
     res = json.loads(buf.getvalue()) if code == 0 else {"missed_at": []}
     head["stalls"] = _stall_summary(mon, 1.0 / rate, res["missed_at"])
     if code != 0:

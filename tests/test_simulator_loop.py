@@ -213,7 +213,7 @@ def test_lockstep_resends_the_step_until_it_is_answered():
 
 
 def test_realtime_own_answer_lets_the_step_be_applied_before_its_tick():
-    """wait_own_answer: True as soon as the answer to the current step is in (the command the
+    """wait_answer(until=tick), realtime: True as soon as the answer to the current step is in (the command the
     tick would apply, so applying it then changes nothing), False at ``until`` or on stopping;
     an answer to an older step does not count."""
     import threading
@@ -221,10 +221,10 @@ def test_realtime_own_answer_lets_the_step_be_applied_before_its_tick():
     clock = Clock()
     loop = EpisodeLoop(sim(3), "realtime", period=0.1, now=clock)
     loop.observe()
-    assert loop.wait_own_answer(until=0.0) is False  # the tick has come: no wait
-    assert loop.wait_own_answer(until=1.0, stopping=lambda: True) is False
+    assert loop.wait_answer(until=0.0) is False  # the tick has come: no wait
+    assert loop.wait_answer(until=1.0, stopping=lambda: True) is False
     got = threading.Event()
-    waiter = threading.Thread(target=lambda: loop.wait_own_answer(until=1.0) and got.set())
+    waiter = threading.Thread(target=lambda: loop.wait_answer(until=1.0) and got.set())
     waiter.start()
     loop.receive(cmd(0, 2.0))  # from another thread, as Zenoh's callback does
     waiter.join(timeout=60)
@@ -235,4 +235,4 @@ def test_realtime_own_answer_lets_the_step_be_applied_before_its_tick():
     loop.observe()
     loop.receive(cmd(0))  # step 1: an answer to step 0 is not step 1's own
     clock.t = 0.2
-    assert loop.wait_own_answer(until=0.2) is False
+    assert loop.wait_answer(until=0.2) is False

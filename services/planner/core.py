@@ -517,14 +517,14 @@ class Planner:
         g, last = self.config.lag_gain, self.last
         if not g or last is None or last[0] != self.step - 1:
             return theta0, base_xy
-        step, th_prev, xy_prev, u_prev = last
+        _, th_prev, xy_prev, u_prev = last
         dt = self.config.dt
         owed = u_prev[1:] - wrapped_delta(theta0, th_prev, self.model) / dt
         moved = float(np.array([np.cos(th_prev[0]), np.sin(th_prev[0])]) @ (base_xy - xy_prev))  # eq. (2): v along phi(k-1)
         owed_v = u_prev[0] - moved / dt
-        head = np.array([np.cos(theta0[0]), np.sin(theta0[0])])
         if max(np.max(np.abs(owed)), abs(owed_v)) <= LAG_TOL:
             return theta0, base_xy
+        head = np.array([np.cos(theta0[0]), np.sin(theta0[0])])
         return self.model.clip_theta(theta0 + g * dt * owed), base_xy + g * dt * owed_v * head
 
     def transition(self, theta0: np.ndarray, theta_bar: np.ndarray) -> np.ndarray:

@@ -16,9 +16,9 @@ and, from any thread, ``loop.receive(cmd)`` for every command that arrives. Cloc
   answers the current state k or the one before it (k - 1, one period older; ``FRESH_STEPS``)
   and arrived within 2 periods; otherwise zero velocity (deadman). A step whose own answer had
   not arrived by its tick is counted missed, whatever was applied. When step k's own answer
-  arrives before the tick, the service applies it then (:meth:`EpisodeLoop.wait_own_answer`:
-  the same command, held over the same period), so the plant's integration of the period is done
-  when the tick comes and state k + 1 goes out on it. After a partition the newest
+  arrives before the tick, the service applies it then (:meth:`EpisodeLoop.wait_answer` until
+  the tick: the same command, held over the same period), so the plant's integration of the
+  period is done when the tick comes and state k + 1 goes out on it. After a partition the newest
   command answers a state seconds old: the robot stays stopped until a command answering a
   current state arrives, and the old ones that the link delivers late are rejected ``stale``.
 
@@ -182,13 +182,15 @@ class EpisodeLoop:
         return self.latest is not None and self.latest["step"] == step
 
     def wait_answer(self, stopping: Callable[[], bool] = lambda: False, resend: Callable[[], None] | None = None,
-                    resend_after: float = 1.0) -> bool:
-        """Lockstep: block until the command answering the current step is in (True), or
-        ``cmd_timeout`` passes or ``stopping()`` (False). ``resend()`` is called each time
-        ``resend_after`` seconds pass without the answer (outside the lock): a peer whose
-        subscription was not yet in place when the step was published gets it again."""
+                    resend_after: float = 1.0, until: float | None = None) -> bool:
+        """Block until the command answering the current step is in (True), or ``cmd_timeout``
+        passes (``until``: that time on ``now``'s clock instead) or ``stopping()`` (False).
+        ``resend()`` is called each time ``resend_after`` seconds pass without the answer (outside
+        the lock): a peer whose subscription was not yet in place when the step was published
+        gets it again. Lockstep waits so for every step; realtime waits until the next tick, and
+        with True step k can be applied at once: it is the command the tick would apply."""
         k = self.sim.t
-        end = self._now() + self.cmd_timeout
+        end = self._now() + self.cmd_timeout if until is None else until
         again = self._now() + resend_after
         while True:
             with self._cv:
@@ -203,19 +205,6 @@ class EpisodeLoop:
                     return True
             resend()
             again = self._now() + resend_after
-
-    def wait_own_answer(self, until: float, stopping: Callable[[], bool] = lambda: False) -> bool:
-        """Realtime: block until the command answering the current step k is in (True), or the
-        time ``until`` (on ``now``'s clock: the next tick) passes or ``stopping()`` (False).
-        With True, step k can be applied at once: it is the command the tick would apply."""
-        k = self.sim.t
-        with self._cv:
-            while k not in self.received:
-                left = until - self._now()
-                if left <= 0 or stopping():
-                    return False
-                self._cv.wait(min(left, 0.1))
-            return True
 
     # ------------------------------------------------------------------ the step
     def decide(self) -> dict | None:
@@ -281,9 +270,7 @@ class EpisodeLoop:
     def describe_late(self) -> str:
         """The missed realtime steps named in :attr:`late_at`, each with its state -> command
         time in ms, or 'never' when no command answered it, e.g. ``'4 (12.1 ms), 5 (never)'``."""
-        with self._cv:
-            return ", ".join(f"{k} ({(self.received[k] - self.published[k]) * 1e3:.1f} ms)"
-                             if k in self.received and k in self.published else f"{k} (never)" for k in self.late_at)
+        return ", ".join(f"{int(k)} ({ms:.1f} ms)" if ms >= 0 else f"{int(k)} (never)" for k, _, ms in self.late_rows())
 
     def late_rows(self) -> np.ndarray:
         """(L, 3) the missed realtime steps of :attr:`late_at`: [step, published (s, ``now``'s

@@ -150,7 +150,7 @@ def run_loop(svc: Service, loop: EpisodeLoop, publish: Callable[[Observation], N
         if loop.clock == "lockstep":  # a step lost before a peer's subscription was in place is sent again
             loop.wait_answer(lambda: svc.stopping, resend=lambda: publish(obs))
         else:  # realtime: the period is integrated as soon as its own command is in, not after the tick
-            early = loop.wait_own_answer(next_tick + period, lambda: svc.stopping)
+            early = loop.wait_answer(lambda: svc.stopping, until=next_tick + period)
             if early and not svc.stopping:
                 loop.advance()
             next_tick = svc.wait_tick(next_tick, period)
