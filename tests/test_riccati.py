@@ -289,13 +289,13 @@ def test_qp_unconstrained_equals_closed_form_sigma_zero(fetch, H):
     assert variance_cost(H, weights, dist) == 0.0
 
 
-def test_qp_random_B_matches_closed_form_with_both_solvers():
+def test_qp_random_B_matches_closed_form_with_every_solver():
     rng = np.random.default_rng(410)
     B, r_tilde, _, weights, e0 = _case(rng, 5, q=100.0)
     dist = rc.Disturbance(alpha=np.array([0.02, 0.01, -0.03]), Sigma=np.zeros((3, 3)))
     d = rc.increments(r_tilde, dist)
     ref = rc.solve_reference(B, d, e0, weights, dist)
-    for solver in ("daqp", "qpoases"):
+    for solver in ("daqp", "casadi-daqp", "qpoases"):
         sol = solve_constrained(B, d, e0, weights, dist, solver=solver)
         assert sol.status == "optimal", solver
         np.testing.assert_allclose(sol.u, ref.u, atol=1e-6)
@@ -408,6 +408,37 @@ def test_qp_tight_joint_limits_are_respected(fetch):
     assert np.all(p2[:, bounded] <= fetch.limits.upper[bounded] + 1e-8)
     assert np.all(p2[:, bounded] >= fetch.limits.lower[bounded] - 1e-8)
     assert np.all(np.abs(sol2.u) <= fetch.limits.u_max + 1e-8)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_qp_daqp_binding_equals_casadi_daqp_with_active_limits(fetch, seed):
+    """The control path's solver (DAQP's own binding) and DAQP behind casadi.conic give the same
+    minimiser when box and joint rows are active (a pose transition riding on the inputs, the
+    robot 5 mrad from its upper limits); the active set is non-empty, so the case can fail."""
+    rng = np.random.default_rng(450 + seed)
+    H = 8
+    weights = rc.CostWeights.paper()
+    dist = rc.Disturbance(alpha=np.array([0.0035, 0.0055, 0.0027]), Sigma=np.eye(3) * 1e-5)
+    cont, bounded = fetch.limits.continuous, ~fetch.limits.continuous
+    th = fetch.limits.upper.copy()
+    th[cont] = rng.uniform(-np.pi, np.pi, size=int(cont.sum()))
+    th[bounded] -= 0.005
+    _, J = fetch.fk_jacobian(th)
+    B = rc.input_matrix(th[:1], J[None], 0.1)[0]
+    d = rc.increments(np.cumsum(rng.normal(scale=0.05, size=(H + 1, NPOSE)), axis=0), dist)
+    e0 = rng.normal(scale=0.1, size=NPOSE)
+    off = np.zeros((H, NU))
+    off[:, 1:] = rng.uniform(-0.2, 0.2, size=NTHETA) * fetch.limits.u_max[1:] * 0.5 ** np.arange(H)[:, None]
+    kw = dict(u_max=fetch.limits.u_max, theta_bar=th, limits=fetch.limits, u_offset=off)
+    a = solve_constrained(B, d, e0, weights, dist, cH=0.2, solver="daqp", **kw)
+    b = solve_constrained(B, d, e0, weights, dist, cH=0.2, solver="casadi-daqp", **kw)
+    assert a.status == b.status == "optimal"
+    assert a.active and b.active
+    np.testing.assert_allclose(a.u, b.u, atol=1e-9, rtol=0)
+    assert a.cost == pytest.approx(b.cost, rel=1e-12)
+    path = joint_path(th, a.u + off)
+    assert np.all(path[:, bounded] <= fetch.limits.upper[bounded] + 1e-8)
+    assert np.all(np.abs(a.u + off) <= fetch.limits.u_max + 1e-8)
 
 
 def test_qp_bad_input():

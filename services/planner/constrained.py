@@ -50,12 +50,15 @@ linearised along the predicted joint path; then ``e(k+1) = e(k) + B(k) u(k) + d(
 Solver
 ------
 The QP is condensed (``u`` is the only variable, ``9 H`` of them) in numpy and solved with
-``casadi.conic`` using **DAQP**, an exact dual active-set solver shipped in the casadi wheel:
-it is silent, fast on dense problems of this size (~ms for H = 24) and returns the exact
-active-set solution (agreement with the closed form ~1e-12, far inside the required 1e-6).
-``qpoases`` (also exact active set) is accepted via ``solver="qpoases"``; it prints a banner on
-construction and is slower. One conic solver is built per ``(solver, H, number of constraint
-rows)`` and cached; the numeric data are passed at each call.
+**DAQP**, an exact dual active-set solver, through its own Python binding (``solver="daqp"``,
+the default): the velocity box goes in as simple bounds and the joint rows as dense rows. About
+0.14 ms a solve at H = 8 on this machine against 0.8 ms for the same solver behind
+``casadi.conic`` (the CasADi call's own overhead), and the two agree to ~1e-14; the control
+path runs this QP whenever the closed form would break a limit. The CasADi conic plugins stay
+as references: ``solver="casadi-daqp"`` (the DAQP shipped in the casadi wheel) and
+``solver="qpoases"`` (also exact active set; it prints a banner on construction and is slower).
+One conic solver is built per ``(solver, H, number of constraint rows)`` and cached; the numeric
+data are passed at each call.
 """
 
 from __future__ import annotations
@@ -64,6 +67,7 @@ from functools import lru_cache
 from typing import NamedTuple
 
 import casadi as ca
+import daqp
 import numpy as np
 
 from services.domain.errors import DarcValueError, check_array
@@ -72,10 +76,12 @@ from services.domain.cost import CostWeights
 from services.domain.human import Disturbance
 from services.planner.riccati import check_horizon
 
-#: Solvers accepted by :func:`solve_constrained` with their casadi options.
+#: Solvers accepted by :func:`solve_constrained`: "daqp" (its own binding, no options) and the
+#: CasADi conic plugins, each as (plugin, options).
 SOLVERS = {
-    "daqp": {},
-    "qpoases": {"printLevel": "none"},
+    "daqp": None,
+    "casadi-daqp": ("daqp", {}),
+    "qpoases": ("qpoases", {"printLevel": "none"}),
 }
 
 #: DAQP exit flags (daqp/include/constants.h) -> text.
@@ -278,16 +284,28 @@ def _joint_rows(H: int, bidx: tuple[int, ...], dt: float) -> np.ndarray:
 @lru_cache(maxsize=64)
 def _conic(solver: str, n: int, m: int) -> ca.Function:
     """A casadi conic solver for a dense QP with ``n`` variables and ``m`` linear rows."""
-    opts = dict(SOLVERS[solver])
-    opts["error_on_fail"] = False
-    return ca.conic(f"darc_qp_{solver}_{n}_{m}", solver, {"h": ca.Sparsity.dense(n, n), "a": ca.Sparsity.dense(m, n)}, opts)
+    plugin, options = SOLVERS[solver]
+    opts = dict(options, error_on_fail=False)
+    return ca.conic(f"darc_qp_{plugin}_{n}_{m}", plugin, {"h": ca.Sparsity.dense(n, n), "a": ca.Sparsity.dense(m, n)}, opts)
+
+
+def _solve(solver: str, Hm, g, A, lba, uba, lbx, ubx) -> tuple[np.ndarray, str]:
+    """x (n,) minimising ``0.5 x'Hm x + g'x`` s.t. ``lbx <= x <= ubx``, ``lba <= A x <= uba``, and
+    the status (:func:`_status`)."""
+    if solver == "daqp":  # simple bounds first, then the rows (daqp.solve's convention)
+        x, _, flag, _ = daqp.solve(Hm, g, np.array(A, dtype=float), np.concatenate([ubx, uba]),
+                                   np.concatenate([lbx, lba]))
+        return np.asarray(x, dtype=float), _status("daqp", {"success": flag == 1, "return_status": flag})
+    qp = _conic(solver, len(g), A.shape[0])
+    res = qp(h=Hm, g=g, a=A, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
+    return np.array(res["x"], dtype=float).reshape(-1), _status(solver, qp.stats())
 
 
 def _status(solver: str, stats: dict) -> str:
     if stats.get("success", False):
         return "optimal"
     raw = stats.get("return_status")
-    if solver == "daqp":
+    if solver in ("daqp", "casadi-daqp"):
         try:
             raw = _DAQP_STATUS.get(int(raw), raw)
         except (TypeError, ValueError):
@@ -360,8 +378,8 @@ def solve_constrained(
         phi are skipped. Give both ``theta_bar`` and ``limits`` or neither.
     dt : float
         Control period (s) used to integrate joint positions.
-    solver : {"daqp", "qpoases"}
-        CasADi conic plugin (both exact active-set solvers).
+    solver : {"daqp", "casadi-daqp", "qpoases"}
+        DAQP through its own binding (default), or a CasADi conic plugin (all exact active-set).
     u_offset : (H, 9) ndarray, optional
         Known velocity added to every input (the pose transition): the box bounds
         ``u + u_offset`` and the joint path integrates ``u + u_offset``; ``u`` is what is solved
@@ -431,10 +449,7 @@ def solve_constrained(
         A = np.zeros((0, n))
         lba = uba = np.zeros(0)
 
-    qp = _conic(solver, n, A.shape[0])
-    res = qp(h=Hm, g=g, a=A, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
-    status = _status(solver, qp.stats())
-    x = np.array(res["x"], dtype=float).reshape(-1)
+    x, status = _solve(solver, Hm, g, A, lba, uba, lbx, ubx)
     u = x.reshape(H, NU)
 
     active = False
