@@ -60,8 +60,12 @@ def default_urdf() -> Path:
 def wrap_angle(a):
     """Wrap angles to (-pi, pi]. Works on scalars and arrays."""
     a = np.asarray(a, dtype=float)
-    w = np.mod(a + math.pi, 2.0 * math.pi) - math.pi
-    return np.where(w == -math.pi, math.pi, w)
+    w = np.mod(a + math.pi, 2.0 * math.pi)
+    w -= math.pi
+    if w.ndim == 0:
+        return np.where(w == -math.pi, math.pi, w)
+    w[w == -math.pi] = math.pi
+    return w
 
 
 @dataclass(frozen=True)
@@ -128,6 +132,9 @@ class FetchModel:
         # Map theta (nv coordinates) to Pinocchio's q (continuous joints use cos/sin pairs).
         self._idx_q = np.array([m.joints[j].idx_q for j in range(1, m.njoints)])
         self._nq_j = np.array([m.joints[j].nq for j in range(1, m.njoints)])
+        # theta_to_q's index arrays: the one-q joints, then the (cos, sin) pairs
+        self._th1, self._q1 = np.flatnonzero(self._nq_j == 1), self._idx_q[self._nq_j == 1]
+        self._th2, self._q2 = np.flatnonzero(self._nq_j == 2), self._idx_q[self._nq_j == 2]
         names = tuple(m.names[1:])
         if names != ("root_joint",) + ARM_JOINTS:
             raise RuntimeError(f"reduced model joints: expected {('root_joint',) + ARM_JOINTS} but found {names}")
@@ -163,12 +170,10 @@ class FetchModel:
         """
         theta = np.atleast_2d(theta)
         q = np.empty((theta.shape[0], self.model.nq))
-        for i, (iq, nq) in enumerate(zip(self._idx_q, self._nq_j)):
-            if nq == 1:
-                q[:, iq] = theta[:, i]
-            else:
-                q[:, iq] = np.cos(theta[:, i])
-                q[:, iq + 1] = np.sin(theta[:, i])
+        q[:, self._q1] = theta[:, self._th1]
+        c = theta[:, self._th2]
+        q[:, self._q2] = np.cos(c)
+        q[:, self._q2 + 1] = np.sin(c)
         return q
 
     def _check_theta(self, theta) -> tuple[np.ndarray, bool]:
@@ -308,10 +313,11 @@ def rpy_from_matrix(Rot: np.ndarray) -> np.ndarray:
     Rot : (N, 3, 3) -> rpy : (N, 3). Same convention as ``pinocchio.rpy.matrixToRpy``,
     vectorised over N (checked against it in the tests).
     """
-    r = np.arctan2(Rot[:, 2, 1], Rot[:, 2, 2])
-    p = np.arctan2(-Rot[:, 2, 0], np.hypot(Rot[:, 0, 0], Rot[:, 1, 0]))
-    y = np.arctan2(Rot[:, 1, 0], Rot[:, 0, 0])
-    return np.stack([r, p, y], axis=1)
+    out = np.empty((Rot.shape[0], 3))
+    out[:, 0] = np.arctan2(Rot[:, 2, 1], Rot[:, 2, 2])
+    out[:, 1] = np.arctan2(-Rot[:, 2, 0], np.hypot(Rot[:, 0, 0], Rot[:, 1, 0]))
+    out[:, 2] = np.arctan2(Rot[:, 1, 0], Rot[:, 0, 0])
+    return out
 
 
 def euler_rate_inverse(rpy: np.ndarray) -> np.ndarray:

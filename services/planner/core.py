@@ -370,6 +370,7 @@ class Planner:
         else:
             self.dist = self.dist_true
         self._Rinv = np.linalg.inv(self.weights.R)
+        self._Q = np.ascontiguousarray(self.weights.Q)
         self._W = transition_weight(self.weights.R, self.weights.kappa, config.tau, config.dt)
         self._evaluate = riccati.EVALUATORS[config.evaluator]
         self._DSD = np.ascontiguousarray(self.dist.D @ self.dist.Sigma @ self.dist.D.T)
@@ -593,8 +594,8 @@ class Planner:
         """
         cfg, idx = self.config, ev.index
         B, e0, d = ev.B[idx], ev.e0[idx], ev.d
-        if self._fused is not None:
-            u_seq, _ = riccati.rollout_compiled(B, d, e0, self.weights, Rinv=self._Rinv)
+        if self._fused is not None:  # B, d, e0 from evaluate(): checked, contiguous
+            u_seq, _ = riccati.rollout_unchecked(B, d, e0, self._Rinv, self._Q)
         else:
             u_seq = riccati.solve_reference(B, d, e0, self.weights, self.dist, float(ev.cH[idx])).u
         off = self.offsets(u_bar)

@@ -337,9 +337,15 @@ def rollout_compiled(B, d, e0, weights: CostWeights, Rinv=None):
     e0 = check_array("e0", e0, (NPOSE,))
     H = check_horizon(d.shape[0])
     Rinv = np.linalg.inv(weights.R) if Rinv is None else check_array("Rinv", Rinv, (NU, NU))
-    u = np.empty((H, NU))
-    e = np.empty((H + 1, NPOSE))
-    _rollout(B, np.ascontiguousarray(Rinv), np.ascontiguousarray(weights.Q), d, e0, u, e)
+    return rollout_unchecked(B, d, e0, np.ascontiguousarray(Rinv), np.ascontiguousarray(weights.Q))
+
+
+def rollout_unchecked(B, d, e0, Rinv, Q):
+    """:func:`rollout_compiled` on inputs already checked (float64, C-contiguous, the shapes
+    there; Rinv (9, 9), Q (6, 6)): the planner's tracking step, which builds them itself."""
+    u = np.empty((d.shape[0], NU))
+    e = np.empty((d.shape[0] + 1, NPOSE))
+    _rollout(B, Rinv, Q, d, e0, u, e)
     return u, e
 
 
