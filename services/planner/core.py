@@ -387,7 +387,7 @@ class Planner:
     def _warm_control(self) -> None:
         """Run once, now, what a step runs only sometimes: a spread pose transition (its null-space
         refinement: 18 ms on its first call, at step 4 of a 100 Hz realtime episode, where it
-        missed the deadline) and, with ``solver='qp'``, the CasADi import and the limit-aware QP
+        missed the deadline) and, with ``solver='qp'``, the QP module's imports and the limit-aware QP
         for this horizon. Leaves the planner's state untouched."""
         th = np.array(THETA_GIVEN, dtype=float)
         self.transition(th, th + 0.01)
@@ -588,7 +588,7 @@ class Planner:
         """u*(0:H-1) (H, 9), the tracking part for the chosen candidate ``ev.index``.
 
         Closed form (9) with B(theta_bar), or with ``relinearise`` B(k) along the joint path
-        that the first pass predicts; with ``solver='qp'`` the CasADi QP over the velocity and
+        that the first pass predicts; with ``solver='qp'`` the QP (DAQP) over the velocity and
         joint-position limits (the pose control riding on each input) whenever the closed form
         would break one of them (where it does not, the QP's minimiser is the closed form).
         """
