@@ -281,13 +281,14 @@ def test_the_cpu_latency_request_writes_its_value_and_a_refusal_is_reported(tmp_
 
 @pytest.mark.parametrize("variant, qp", [("darc", True), ("paper", False)])
 def test_a_planner_is_warm_before_its_first_step(variant, qp):
-    """What a step runs only sometimes (the spread pose transition, the CasADi QP of the darc
-    variant) has run once when the planner is built, so its first call is not on the control
-    path; the planner's state is untouched by it."""
+    """What a step runs only sometimes (the spread pose transition, the darc variant's QP on
+    DAQP) has run once when the planner is built, so its first call is not on the control
+    path; the planner's state is untouched by it. The QP's joint rows for this horizon are
+    cached only by a solve with the limits."""
     out = in_child(
         "import sys\n"
         "from services.planner.core import Planner, PlannerConfig\n"
         f"pl = Planner(PlannerConfig(variant={variant!r}))\n"
         "qp = sys.modules.get('services.planner.constrained')\n"
-        "print(qp._conic.cache_info().currsize if qp else 'no QP', pl.step, pl.target)")
-    assert out == ("1 0 None" if qp else "no QP 0 None")
+        "print(qp._joint_rows.cache_info().currsize if qp else 'no QP', 'daqp' in sys.modules, pl.step, pl.target)")
+    assert out == ("1 True 0 None" if qp else "no QP False 0 None")
