@@ -64,9 +64,8 @@ data are passed at each call.
 from __future__ import annotations
 
 from functools import lru_cache
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
-import casadi as ca
 import daqp
 import numpy as np
 
@@ -75,6 +74,9 @@ from services.domain.robot import NPOSE, NTHETA, NU
 from services.domain.cost import CostWeights
 from services.domain.human import Disturbance
 from services.planner.riccati import check_horizon
+
+if TYPE_CHECKING:  # CasADi is imported only by the reference solvers (173 ms at start-up)
+    import casadi as ca
 
 #: Solvers accepted by :func:`solve_constrained`: "daqp" (its own binding, no options) and the
 #: CasADi conic plugins, each as (plugin, options).
@@ -284,6 +286,8 @@ def _joint_rows(H: int, bidx: tuple[int, ...], dt: float) -> np.ndarray:
 @lru_cache(maxsize=64)
 def _conic(solver: str, n: int, m: int) -> ca.Function:
     """A casadi conic solver for a dense QP with ``n`` variables and ``m`` linear rows."""
+    import casadi as ca
+
     plugin, options = SOLVERS[solver]
     opts = dict(options, error_on_fail=False)
     return ca.conic(f"darc_qp_{plugin}_{n}_{m}", plugin, {"h": ca.Sparsity.dense(n, n), "a": ca.Sparsity.dense(m, n)}, opts)
@@ -292,7 +296,8 @@ def _conic(solver: str, n: int, m: int) -> ca.Function:
 def _solve(solver: str, Hm, g, A, lba, uba, lbx, ubx) -> tuple[np.ndarray, str]:
     """x (n,) minimising ``0.5 x'Hm x + g'x`` s.t. ``lbx <= x <= ubx``, ``lba <= A x <= uba``, and
     the status (:func:`_status`)."""
-    if solver == "daqp":  # simple bounds first, then the rows (daqp.solve's convention)
+    if solver == "daqp":  # simple bounds first, then the rows (daqp.solve's convention); A is
+        # copied because daqp needs a writable buffer and the cached joint rows are read-only
         x, _, flag, _ = daqp.solve(Hm, g, np.array(A, dtype=float), np.concatenate([ubx, uba]),
                                    np.concatenate([lbx, lba]))
         return np.asarray(x, dtype=float), _status("daqp", {"success": flag == 1, "return_status": flag})
