@@ -26,7 +26,7 @@ import time
 
 import numpy as np
 
-from services.planner.core import Planner, PlannerConfig
+from services.planner.core import Planner, PlannerConfig, wrapped_delta
 
 SPEC_KEYS = ("scenario", "predictor", "method", "H", "q", "eta", "seed", "steps", "generator", "drift", "variant")
 
@@ -87,8 +87,6 @@ class RecordingPlanner(Planner):
         self.dtheta: list[np.ndarray] = []
 
     def plan(self, theta0, *args, **kw):
-        from services.planner.core import wrapped_delta
-
         res = super().plan(theta0, *args, **kw)
         self.u0.append(res.u_seq[0].copy())
         self.ubar.append(res.u_bar.copy())

@@ -194,3 +194,50 @@ def test_generate_equals_the_plain_reference(fm, samplers, name):
         assert got.note.startswith(ref.note), (got.note, ref.note)
         n_fallback += got.fallback
     assert 0 < n_fallback < len(inputs)  # both branches compared
+
+
+def test_single_configuration_fk_equals_the_batch_of_one(fm):
+    """``FetchModel.fk`` of one (8,) configuration (the plant's every step) takes its own short
+    path; it must give what the batch path gives for that configuration, to the bit."""
+    rng = np.random.default_rng(7)
+    th = _configs(fm, rng, 2000)
+    batch = fm.fk(th)
+    single = np.array([fm.fk(t) for t in th])
+    assert np.array_equal(single, batch)
+    assert np.array_equal(np.array([fm.fk_unchecked(t) for t in th]), batch)
+
+
+def test_integrate_equals_the_statement_it_replaced(fm):
+    """``FetchModel.integrate`` on a copy in place: equal to ``clip_theta(concatenate(...))``
+    with saturating and non-saturating commands and joints driven past their limits."""
+    rng = np.random.default_rng(8)
+    lim = fm.limits
+    for _ in range(2000):
+        th = _configs(fm, rng, 1)[0]
+        u = rng.uniform(-2, 2, 9) * lim.u_max
+        uc = np.clip(u, -lim.u_max, lim.u_max)
+        ref = fm.clip_theta(np.concatenate([[th[0] + 0.1 * uc[1]], th[1:] + 0.1 * uc[2:]]))
+        got, got_uc = fm.integrate(th, u, 0.1)
+        assert np.array_equal(got, ref) and np.array_equal(got_uc, uc)
+
+
+def test_draw_rng_gives_default_rngs_stream_in_every_thread():
+    """The sampler's seeded draw restores a cached PCG64 state: the same numbers as
+    ``np.random.default_rng(seed)``, also when two threads draw for different seeds at once."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from services.domain.candidates import draw_rng
+
+    seeds = [0, 1, 2**31 + 5, np.uint32(4_000_000_000), np.int64(77)] * 40
+
+    def draws(seed):
+        return draw_rng(seed).standard_normal(64), np.random.default_rng(seed).standard_normal(64)
+
+    with ThreadPoolExecutor(2) as ex:
+        for got, ref in ex.map(draws, seeds):
+            assert np.array_equal(got, ref)
+    g = np.random.default_rng(3)
+    assert draw_rng(g) is g
+    assert isinstance(draw_rng(None), np.random.Generator)
+    with pytest.raises(ValueError):
+        draw_rng(-1)

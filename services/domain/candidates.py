@@ -8,6 +8,8 @@ the draw. The generators themselves live in the sampler (``services/sampler/gene
 
 from __future__ import annotations
 
+import functools
+import threading
 from typing import NamedTuple, Protocol
 
 import numpy as np
@@ -33,6 +35,31 @@ class CandidateSet(NamedTuple):
 
 class CandidateGenerator(Protocol):
     def generate(self, theta0: np.ndarray, K: int, rng: int | np.random.Generator) -> CandidateSet: ...
+
+
+@functools.lru_cache(maxsize=1 << 14)
+def _pcg64_state(seed: int) -> dict:
+    return np.random.PCG64(seed).state
+
+
+_LOCAL = threading.local()
+
+
+def draw_rng(rng: int | np.random.Generator | None) -> np.random.Generator:
+    """``np.random.default_rng(rng)`` for a generator's draw, the same stream to the bit.
+
+    An integer seed restores a cached PCG64 state into this thread's Generator (the planner's
+    candidate seeds recur across the methods of one episode seed, and seeding costs ~9 us
+    against ~1 us to restore); the Generator is valid until the thread's next call. A
+    Generator is returned as is, None gives a fresh one.
+    """
+    if not isinstance(rng, (int, np.integer)) or isinstance(rng, bool):
+        return np.random.default_rng(rng)
+    g = getattr(_LOCAL, "g", None)
+    if g is None:
+        g = _LOCAL.g = np.random.Generator(np.random.PCG64(0))
+    g.bit_generator.state = _pcg64_state(int(rng))
+    return g
 
 
 _FAST_DLS: dict = {}

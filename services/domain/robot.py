@@ -135,6 +135,7 @@ class FetchModel:
         # theta_to_q's index arrays: the one-q joints, then the (cos, sin) pairs
         self._th1, self._q1 = np.flatnonzero(self._nq_j == 1), self._idx_q[self._nq_j == 1]
         self._th2, self._q2 = np.flatnonzero(self._nq_j == 2), self._idx_q[self._nq_j == 2]
+        self._q2s = self._q2 + 1
         names = tuple(m.names[1:])
         if names != ("root_joint",) + ARM_JOINTS:
             raise RuntimeError(f"reduced model joints: expected {('root_joint',) + ARM_JOINTS} but found {names}")
@@ -157,6 +158,9 @@ class FetchModel:
             u_max=np.concatenate([[base_v_max], vel]),
         )
         self.data = m.createData()
+        b = ~continuous  # clip_theta's bounded joints and their limits, taken once
+        self._bounded, self._lo_b, self._hi_b = b, lower[b], upper[b]
+        self._neg_u_max = -self.limits.u_max
 
     # ------------------------------------------------------------------ helpers
     def create_data(self) -> pin.Data:
@@ -173,7 +177,7 @@ class FetchModel:
         q[:, self._q1] = theta[:, self._th1]
         c = theta[:, self._th2]
         q[:, self._q2] = np.cos(c)
-        q[:, self._q2 + 1] = np.sin(c)
+        q[:, self._q2s] = np.sin(c)
         return q
 
     def _check_theta(self, theta) -> tuple[np.ndarray, bool]:
@@ -207,9 +211,27 @@ class FetchModel:
         theta : (8,) or (N, 8) -> s : (6,) or (N, 6), ``[x, y, z, roll, pitch, yaw]``.
         """
         th, single = self._check_theta(theta)
+        if single:
+            return self.fk_unchecked(th[0], data)
         p, Rot = self.placements(th, data)
-        s = np.concatenate([p, rpy_from_matrix(Rot)], axis=1)
-        return s[0] if single else s
+        return np.concatenate([p, rpy_from_matrix(Rot)], axis=1)
+
+    def fk_unchecked(self, th: np.ndarray, data: pin.Data | None = None) -> np.ndarray:
+        """:meth:`fk` of one configuration th (8,), float64 and already checked -> s (6,): the
+        same Pinocchio call and :func:`rpy_from_matrix` on a batch of one, without the batch's
+        loop and copies (equal bit for bit, tested; the plant calls it every step)."""
+        data = data or self.data
+        q = np.empty(self.model.nq)
+        q[self._q1] = th[self._th1]
+        c = th[self._th2]
+        q[self._q2] = np.cos(c)
+        q[self._q2s] = np.sin(c)
+        pin.framesForwardKinematics(self.model, data, q)
+        M = data.oMf[self.ee_frame]
+        s = np.empty(6)
+        s[:3] = M.translation
+        s[3:] = rpy_from_matrix(M.rotation[None])[0]
+        return s
 
     def fk_jacobian(self, theta: np.ndarray, data: pin.Data | None = None):
         """Forward kinematics and Euler-rate Jacobian together.
@@ -274,8 +296,8 @@ class FetchModel:
     def clip_theta(self, theta: np.ndarray, phi_ref: float | np.ndarray = 0.0) -> np.ndarray:
         """Clip bounded joints to their limits (continuous joints and phi are left alone)."""
         th = np.array(theta, dtype=float)
-        b = ~self.limits.continuous
-        th[..., b] = np.clip(th[..., b], self.limits.lower[b], self.limits.upper[b])
+        b = self._bounded
+        th[..., b] = np.clip(th[..., b], self._lo_b, self._hi_b)
         return th
 
     def integrate(self, theta: np.ndarray, u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -287,10 +309,13 @@ class FetchModel:
         steps with this function and the planner predicts the next configuration with it, so
         the two agree to the bit when the plant follows the command.
         """
-        umax = self.limits.u_max
-        uc = np.clip(u, -umax, umax)
-        th = np.concatenate([[theta[0] + dt * uc[1]], theta[1:] + dt * uc[2:]])
-        return self.clip_theta(th), uc
+        uc = np.clip(u, self._neg_u_max, self.limits.u_max)
+        th = np.array(theta, dtype=float)
+        th[0] += dt * uc[1]
+        th[1:] += dt * uc[2:]
+        b = self._bounded
+        th[b] = np.clip(th[b], self._lo_b, self._hi_b)  # clip_theta, on the copy made here
+        return th, uc
 
     def within_limits(self, theta: np.ndarray, tol: float = 0.0) -> np.ndarray:
         """Boolean (N,) : bounded joints within their limits (continuous joints always pass)."""

@@ -25,6 +25,7 @@ and plans from the motion a lagging plant still owes the last command (``lag_gai
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -335,6 +336,7 @@ def limit_barrier(theta_bar: np.ndarray, model: FetchModel, margin: float) -> np
     return np.sum(np.clip(1.0 - m / margin, 0.0, None) ** 2, axis=1)
 
 
+@functools.lru_cache(maxsize=1 << 14)  # a grid worker meets each (seed, step) once per PO method, Q and eta
 def candidate_seed(seed: int, step: int) -> int:
     """The integer seed of step ``step``'s candidate draw in an episode seeded ``seed``.
 
@@ -374,6 +376,8 @@ class Planner:
         self._W = transition_weight(self.weights.R, self.weights.kappa, config.tau, config.dt)
         self._evaluate = riccati.EVALUATORS[config.evaluator]
         self._DSD = np.ascontiguousarray(self.dist.D @ self.dist.Sigma @ self.dist.D.T)
+        self._Dalpha = self.dist.D @ self.dist.alpha  # d(k)'s drift term (riccati.increments)
+        self._u_lo = -self.model.limits.u_max
         self._fused = FusedEvaluator(self.model) if config.evaluator == "compiled" else None
         self.step = 0
         self.target: np.ndarray | None = None  # theta_bar* of the transition under way (carry_over)
@@ -409,18 +413,19 @@ class Planner:
 
     # ------------------------------------------------------------------ evaluation
     def evaluate(self, cand: np.ndarray, theta0: np.ndarray, base_xy: np.ndarray,
-                 r_window: np.ndarray) -> "Evaluation":
+                 r_window: np.ndarray, checked: bool = False) -> "Evaluation":
         """Steps 4-10 of Algorithm 1 for a whole candidate set in one call.
 
         cand : (N, 8), theta0 : (8,), base_xy : (2,), r_window : (H+1, 6) -> :class:`Evaluation`
         with J* : (N,) and the per-candidate B : (N, 6, 9), e0 : (N, 6), cH : (N,), d : (H, 6).
         c(H) is the paper's with ``price='kappa'`` and no limit barrier; otherwise the
         variant's terms (:meth:`variant_terminal`) replace kappa |dtheta|^2 (J* is linear in c(H)).
+        ``checked``: r_window is already a finite float64 (H+1, 6) array (:meth:`plan` checks it).
         """
         cfg = self.config
         kappa = self.weights.kappa if cfg.price == "kappa" else 0.0
         if self._fused is not None:
-            d = riccati.increments(r_window, self.dist)
+            d = riccati.increments_unchecked(r_window, self._Dalpha) if checked else riccati.increments(r_window, self.dist)
             J_star, B, e0, cH = self._fused(np.ascontiguousarray(cand, dtype=float), theta0, base_xy,
                                             r_window[0], d, cfg.dt, kappa, self.weights.w_theta,
                                             self._Rinv, self.weights.Q, self._DSD)
@@ -598,6 +603,8 @@ class Planner:
             u_seq, _ = riccati.rollout_unchecked(B, d, e0, self._Rinv, self._Q)
         else:
             u_seq = riccati.solve_reference(B, d, e0, self.weights, self.dist, float(ev.cH[idx])).u
+        if not (cfg.relinearise or cfg.solver == "qp"):
+            return u_seq  # the offsets enter only the relinearised path and the QP's check
         off = self.offsets(u_bar)
         if cfg.relinearise:
             path = self.joint_path(theta0, u_seq + off)[:-1]
@@ -636,7 +643,7 @@ class Planner:
             theta0, base_xy = self.lag_start(theta0, base_xy)
         cand, do_po, note, fallback, stateful = self._candidate_rows(theta0, candidates, pregenerated)
         t1 = time.perf_counter()
-        ev = self.evaluate(cand, theta0, base_xy, r_window)
+        ev = self.evaluate(cand, theta0, base_xy, r_window, checked=True)
         t2 = time.perf_counter()
         theta_bar = cand[ev.index].copy()
         u_bar = self.transition(theta0, theta_bar)
@@ -648,7 +655,7 @@ class Planner:
             self.target = theta_bar if np.max(np.abs(left)) > FINISH_TOL else None
         if stateful:
             lim = self.model.limits.u_max
-            self.last = (self.step, measured[0].copy(), measured[1].copy(), np.clip(u, -lim, lim))
+            self.last = (self.step, measured[0].copy(), measured[1].copy(), np.clip(u, self._u_lo, lim))
         t3 = time.perf_counter()
         self.step += 1
         return PlanResult(

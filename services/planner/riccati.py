@@ -63,9 +63,15 @@ def increments(r_tilde: np.ndarray, dist: Disturbance) -> np.ndarray:
     r = check_array("r_tilde", r_tilde, (None, NPOSE))
     if r.shape[0] < 2:
         raise DarcValueError(f"r_tilde: expected shape (H+1, 6) with H >= 1 but found {r.shape}")
+    return increments_unchecked(r, dist.D @ dist.alpha)
+
+
+def increments_unchecked(r: np.ndarray, Dalpha: np.ndarray) -> np.ndarray:
+    """:func:`increments` of a checked r (H+1, 6), H >= 1, with ``Dalpha = D alpha`` (6,) taken
+    once by the caller (the planner) -> d : (H, 6)."""
     diff = r[:-1] - r[1:]
     diff[:, 3:] = wrap_angle(diff[:, 3:])
-    return diff - dist.D @ dist.alpha
+    return diff - Dalpha
 
 
 def input_matrix(phi: np.ndarray, J: np.ndarray, dt: float) -> np.ndarray:

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.domain.errors import DarcValueError, check_array
-from services.domain.candidates import CandidateGenerator, CandidateSet, dls_refine
+from services.domain.candidates import CandidateGenerator, CandidateSet, dls_refine, draw_rng
 from services.domain.robot import NTHETA, FetchModel
 
 
@@ -39,7 +39,7 @@ class NullSpaceGenerator:
     tol: float = 1e-4
 
     def generate(self, theta0: np.ndarray, K: int, rng: int | np.random.Generator) -> CandidateSet:
-        rng = np.random.default_rng(rng)
+        rng = draw_rng(rng)
         theta0 = check_array("theta0", theta0, (NTHETA,))
         if not isinstance(K, (int, np.integer)) or K < 1:
             raise DarcValueError(f"K: expected an integer >= 1 but found {K!r}")

@@ -30,7 +30,7 @@ from numba import njit
 
 from services.domain.errors import DarcValueError, check_array
 from services.domain.robot import NTHETA, FetchModel, rpy_from_matrix, wrap_angle
-from services.domain.candidates import CandidateSet
+from services.domain.candidates import CandidateSet, draw_rng
 from services.domain.fastfk import FastDLS, FastFK, _fk
 from services.sampler.collision import SelfCollision, ThetaToQ
 from services.sampler.cvae import CVAE, load_model
@@ -302,7 +302,7 @@ class CVAESampler:
         ``rng`` : a Generator, an int seed (reproducible draw, as the sampler service passes
         a request's ``seed``) or None. ``K=None`` uses the constructor's ``k``."""
         theta0, K = self._check(theta0, K)
-        rng = np.random.default_rng(rng)  # a Generator is used as is; an int seed or None makes one
+        rng = draw_rng(rng)  # a Generator is used as is; an int seed or None makes one
         if s_target is None:
             s = self._pose(theta0)
         else:

@@ -64,11 +64,14 @@ class KinematicPlant:
 
     @property
     def theta(self) -> np.ndarray:
-        return np.concatenate([[self._base[2]], self._arm])
+        th = np.empty(NTHETA)
+        th[0] = self._base[2]
+        th[1:] = self._arm
+        return th
 
     def state(self) -> RobotState:
         th = self.theta
-        ee = self.model.fk(th)
+        ee = self.model.fk_unchecked(th)  # th is built here: FetchModel.fk without its checks
         ee[:2] += self._base[:2]
         return RobotState(self._base.copy(), th, ee, self._saturated)
 
