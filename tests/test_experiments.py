@@ -109,6 +109,8 @@ def test_pipeline_reduced_grid_cached_and_resumable(tmp_path):
     assert res["meta"]["runs"][0]["complete"] and res["meta"]["runs"][0]["episodes_run"] == res["grid"]["episodes_run"]
     for f in ("fig5_tracking.png", "fig6_cost.png"):
         assert (tmp_path / "figures" / f).stat().st_size > 10_000
+    # relative to --out (absolute here, as the default is): no directory of the machine in results.json
+    assert {"figures/fig5_tracking.png", "figures/fig6_cost.png"} <= set(res["figures"])
     # local run of the same spec equals what the Dask workers produced and cached
     loc = run_local(make_spec("A", "nominal", "NPO-HU", 8, 1500.0, 0.3, 1, 12))
     cache = Cache(tmp_path / "cache")

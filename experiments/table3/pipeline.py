@@ -72,7 +72,7 @@ def _run_parts(args, sel: dict, cache: Cache, ex: Executor, out: Path, res: dict
     if "table5" in parts:
         res["table5"] = {"cells": table5(args.t5_repeats), "note": TABLE5_NOTE.format(repeats=args.t5_repeats)}
     if "figures" in parts and args.via == "local":  # the services' episode report carries no traces
-        res["figures"] = figures(grid["table3 paper"], got["table3 paper"], out / "figures")
+        res["figures"] = _relative(figures(grid["table3 paper"], got["table3 paper"], out / "figures"), out)
 
 
 def _table3_part(args, specs: list[dict], results: list[dict], res: dict, variant: str, workers: int, n_run: int,
@@ -89,6 +89,13 @@ def _table3_part(args, specs: list[dict], results: list[dict], res: dict, varian
         res["timing"] = tm
     else:
         res[f"table3_{variant}"] = out | {"timing": tm}
+
+
+def _relative(paths: list[str], out: Path) -> list[str]:
+    """Figure paths as results.json records them: relative to the output directory
+    (``figures/fig5_tracking.png``), never a directory of the machine (the default ``--out`` is
+    absolute)."""
+    return [Path(p).relative_to(out).as_posix() for p in paths]
 
 
 def _meta(args, sel: dict, command: str, wall: float, ex: Executor) -> dict:
@@ -121,7 +128,7 @@ def rerender(out: Path) -> int:
                              meta["generator"])
         pairs = [(s, cache.cell(cell_config(s, meta["via"]))["results"].get(str(s["seed"]))) for s in specs]
         pairs = [(s, r) for s, r in pairs if r is not None]
-        res["figures"] = figures([s for s, _ in pairs], [r for _, r in pairs], out / "figures")
+        res["figures"] = _relative(figures([s for s, _ in pairs], [r for _, r in pairs], out / "figures"), out)
         (out / "results.json").write_text(json.dumps(res, indent=1, default=float))
     (out / "REPORT.md").write_text(render(res, out))
     print(f"re-rendered {out / 'REPORT.md'}", file=sys.stderr)
