@@ -295,7 +295,10 @@ class FetchModel:
 
     def clip_theta(self, theta: np.ndarray, phi_ref: float | np.ndarray = 0.0) -> np.ndarray:
         """Clip bounded joints to their limits (continuous joints and phi are left alone)."""
-        th = np.array(theta, dtype=float)
+        return self._clip_bounded(np.array(theta, dtype=float))
+
+    def _clip_bounded(self, th: np.ndarray) -> np.ndarray:
+        """:meth:`clip_theta` in place on ``th`` (float64, ..., 8), which it returns."""
         b = self._bounded
         th[..., b] = np.clip(th[..., b], self._lo_b, self._hi_b)
         return th
@@ -313,9 +316,7 @@ class FetchModel:
         th = np.array(theta, dtype=float)
         th[0] += dt * uc[1]
         th[1:] += dt * uc[2:]
-        b = self._bounded
-        th[b] = np.clip(th[b], self._lo_b, self._hi_b)  # clip_theta, on the copy made here
-        return th, uc
+        return self._clip_bounded(th), uc  # clip_theta, on the copy made here
 
     def within_limits(self, theta: np.ndarray, tol: float = 0.0) -> np.ndarray:
         """Boolean (N,) : bounded joints within their limits (continuous joints always pass)."""

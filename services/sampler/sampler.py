@@ -24,15 +24,14 @@ import math
 from pathlib import Path
 
 import numpy as np
-import pinocchio as pin
 import torch
 from numba import njit
 
 from services.domain.errors import DarcValueError, check_array
-from services.domain.robot import NTHETA, FetchModel, rpy_from_matrix, wrap_angle
+from services.domain.robot import NTHETA, FetchModel, wrap_angle
 from services.domain.candidates import CandidateSet, draw_rng
 from services.domain.fastfk import FastDLS, FastFK, _fk
-from services.sampler.collision import SelfCollision, ThetaToQ
+from services.sampler.collision import SelfCollision
 from services.sampler.cvae import CVAE, load_model
 
 
@@ -214,7 +213,6 @@ class CVAESampler:
         self._lo, self._hi = lim.lower.copy(), lim.upper.copy()
         self._lo_tol, self._hi_tol = lim.lower - LIMIT_TOLERANCE, lim.upper + LIMIT_TOLERANCE
         self._data = self.model.create_data()  # for f(theta0): the model's default data is the planner's
-        self._theta_to_q = ThetaToQ(self.model)
         self._dls = FastDLS(self.model)
         if engine == "numpy":
             self._filter(np.zeros((1, NTHETA)), np.zeros(6), np.zeros(NTHETA))  # compile / load the caches now
@@ -253,16 +251,8 @@ class CVAESampler:
 
     def _pose(self, theta0: np.ndarray) -> np.ndarray:
         """``FetchModel.fk(theta0)`` (8,) -> (6,) on the sampler's own Pinocchio data, without
-        its input checks (theta0 is checked by :meth:`_check`); the same calls, equal bit for bit."""
-        m = self.model
-        q = self._theta_to_q(theta0[None])
-        pin.framesForwardKinematics(m.model, self._data, q[0])
-        M = self._data.oMf[m.ee_frame]
-        p = np.empty((1, 3))
-        Rot = np.empty((1, 3, 3))
-        p[0] = M.translation
-        Rot[0] = M.rotation
-        return np.concatenate([p, rpy_from_matrix(Rot)], axis=1)[0]
+        its input checks (theta0 is checked by :meth:`_check`): ``fk_unchecked``, equal bit for bit."""
+        return self.model.fk_unchecked(theta0, self._data)
 
     def _check_pose(self, s: np.ndarray, phi: float) -> None:
         # Shoulder centre rotates with the heading about z.
