@@ -29,7 +29,7 @@ import numpy as np
 from proto import codec, keys
 from services.domain.scenario import SCENARIOS
 from services.runtime.config import ConfigError
-from services.runtime.transport import TransportConfig, loopback
+from services.runtime.transport import CONNECT_RETRY, TransportConfig, loopback
 from services.domain.candidates import LATE_CANDIDATES
 from services.runtime.affinity import add_sched_args
 from services.upconfig import SHORTCUTS, render, resolve
@@ -279,9 +279,13 @@ class _Watch:
         self.by_step: dict[int, dict] = {}  # step -> the planner's timings of its first command
         self.steps = steps
         self.late = 0  # commands planned without their (late) candidate set
+        # The services start after this session and never connect to it: with Zenoh's default
+        # retry (backing off to 4 s) it could join the simulator after a short episode's report
+        # had gone out, and darc up then failed 'without an episode report'. It retries as
+        # often as a session that listens nowhere.
         transport = TransportConfig(listen=(loopback(a.base_port + OFFSET["launcher"]),),
                                     connect=tuple(loopback(a.base_port + OFFSET[n]) for n in started_services(a)),
-                                    secure=a.secure, identity="client")
+                                    secure=a.secure, identity="client", extra={"connect/retry": CONNECT_RETRY})
         self.session = zenoh.open(transport.to_zenoh())
         self.subs = [self.session.declare_subscriber(keys.episode(robot), self._on_episode),
                      self.session.declare_subscriber(keys.command(robot), self._on_command)]
