@@ -117,7 +117,9 @@ def test_npo_evaluates_only_current(model):
 
 
 def test_periodic_pose_optimisation_every_five_steps(model):
-    pl = make_planner(PlannerConfig(method="pPO-HU"), model)
+    """pPO-HU draws candidates every fifth step (carry-over off: a transition under way would
+    also mark the steps between as pose-optimised)."""
+    pl = make_planner(PlannerConfig(method="pPO-HU", carry_over=False), model)
     rng = np.random.default_rng(0)
     flags = [pl.plan(THETA0, np.zeros(2), window(model, 8, rng)).pose_optimised for _ in range(11)]
     assert flags == [k % 5 == 0 for k in range(11)]

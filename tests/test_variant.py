@@ -13,8 +13,8 @@ from services.domain.errors import DarcValueError
 from services.domain.robot import FetchModel, wrap_angle
 from services.domain.scenario import THETA_GIVEN
 from services.inprocess import EpisodeConfig, make_planner, run_episode
-from services.planner.core import (FINISH_TOL, POSE_TOL, VARIANT_FIELDS, VARIANTS, Planner, PlannerConfig,
-                                   limit_barrier, transition_weight, wrapped_delta)
+from services.planner.core import (FINISH_TOL, HEADING_MIN, POSE_TOL, VARIANT_FIELDS, VARIANTS, Planner, PlannerConfig,
+                                   heading_cost, limit_barrier, transition_weight, wrapped_delta)
 from services.sampler.generators import NullSpaceGenerator
 
 from tests.test_planner import THETA0, model, window  # noqa: F401  (the shared fixture and reference window)
@@ -108,7 +108,62 @@ def test_darc_prices_the_change_the_paper_does_not(model):
     W = transition_weight(np.eye(9), 1.0, PlannerConfig().tau, 0.1)
     extra = np.einsum("ni,ij,nj->n", delta, W, delta) - np.sum(delta**2, axis=1)
     extra += PlannerConfig().limit_weight * limit_barrier(cand, model, PlannerConfig().limit_margin)
+    extra += heading_cost(cand, win, PlannerConfig().heading_weight)
     assert np.allclose(dd.J_star - pp.J_star, extra, rtol=1e-9, atol=1e-9)
+
+
+def _walk(heading: float, H: int = 8, speed: float = 0.12) -> np.ndarray:
+    """A reference window (H+1, 6) moving at ``speed`` m/s along ``heading``, r(0) off the line."""
+    k = np.arange(H + 1)[:, None]
+    win = np.zeros((H + 1, 6))
+    win[:, :2] = 0.1 * speed * k * np.array([np.cos(heading), np.sin(heading)])
+    win[0, :2] += [0.3, -0.2]  # the observation r(0) does not set the direction
+    return win
+
+
+@pytest.mark.parametrize("psi", [0.0, 1.2, -2.9, np.pi])
+def test_heading_cost_is_the_squared_wrapped_angle_to_the_walk(psi):
+    """Closed form: w wrap(phi - psi)^2 with psi the direction of r(1) -> r(H), wrapped across pi."""
+    cand = np.zeros((4, 8))
+    cand[:, 0] = psi + np.array([0.0, 0.5, -0.25, 2 * np.pi - 0.1])
+    got = heading_cost(cand, _walk(psi), 0.3)
+    assert got == pytest.approx(0.3 * np.array([0.0, 0.25, 0.0625, 0.01]), abs=1e-12)
+
+
+def test_heading_cost_is_zero_without_a_direction():
+    """A standing human (displacement below HEADING_MIN), H = 1 and weight 0 give no term."""
+    cand = np.zeros((3, 8))
+    cand[:, 0] = [0.0, 1.0, -2.0]
+    assert not np.any(heading_cost(cand, _walk(0.5, speed=0.9 * HEADING_MIN / 0.7), 0.3))
+    assert not np.any(heading_cost(cand, _walk(0.5, H=1), 0.3))
+    assert not np.any(heading_cost(cand, _walk(0.5), 0.0))
+    assert np.all(heading_cost(cand, _walk(0.5, speed=2 * HEADING_MIN / 0.7), 0.3)[1:] > 0)
+
+
+def test_heading_weight_sets_the_choice_not_the_tracking(model):
+    """Among candidates on one pose, a heading weight moves the argmin toward the walk's
+    direction; with a single candidate (NPO) the plan's command is the same with or without it."""
+    rng = np.random.default_rng(4)
+    cand = np.vstack([THETA0, same_pose(model, THETA0, 12, rng)])
+    psi = float(cand[np.argmax(np.abs(cand[:, 0] - THETA0[0])), 0])  # walk along the most turned one
+    win = _walk(psi)
+    win[:, 2:] = model.fk(THETA0)[2:]
+    off = Planner(PlannerConfig(heading_weight=0.0), model=model).evaluate(cand, THETA0, np.zeros(2), win)
+    big = Planner(PlannerConfig(heading_weight=1e4), model=model).evaluate(cand, THETA0, np.zeros(2), win)
+    d = lambda ev: abs(wrap_angle(cand[ev.index, 0] - psi))  # noqa: E731
+    assert d(big) <= d(off) and d(big) == pytest.approx(np.min(np.abs(wrap_angle(cand[:, 0] - psi))))
+    for w in (0.0, 0.3):
+        pl = Planner(PlannerConfig(method="NPO-HU", heading_weight=w, lag_gain=0.0), model=model)
+        u = pl.plan(THETA0, np.zeros(2), win).u
+        if w == 0.0:
+            u_ref = u
+    assert np.array_equal(u, u_ref)
+
+
+def test_heading_weight_is_darcs_and_checked():
+    assert PlannerConfig().heading_weight == 0.3 and PlannerConfig(variant="paper").heading_weight == 0.0
+    with pytest.raises(DarcValueError, match="heading_weight: expected a finite value >= 0 but found -1"):
+        PlannerConfig(heading_weight=-1.0)
 
 
 # ---------------------------------------------------------------------------- the transition

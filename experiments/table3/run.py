@@ -17,6 +17,7 @@ with it and the scheduler runs it again elsewhere; only completed bundles reach 
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -61,9 +62,13 @@ class SchedulerError(RuntimeError):
 # ---------------------------------------------------------------------------- cache
 def cell_config(spec: dict, via: str) -> dict:
     """The spec without its seed, plus what else decides its results (via, cache, trace and
-    scenario versions: episodes of older scenarios are never reused)."""
+    scenario versions, and what the spec's planner variant sets: episodes of older scenarios or
+    of a variant since changed are never reused)."""
+    from services.planner.core import VARIANTS
+
     c = {k: v for k, v in spec.items() if k != "seed"}
-    c.update(via=via, cache_version=CACHE_VERSION, trace_policy=TRACE_POLICY, scenario_version=SCENARIO_VERSION)
+    c.update(via=via, cache_version=CACHE_VERSION, trace_policy=TRACE_POLICY, scenario_version=SCENARIO_VERSION,
+             variant_fields=dataclasses.asdict(VARIANTS[spec["variant"]]))
     return c
 
 

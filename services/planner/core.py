@@ -103,6 +103,8 @@ class Variant:
         pose (:data:`POSE_TOL`); False: ``u_bar = dtheta / tau`` as printed.
     lag_gain : gamma of :meth:`Planner.lag_start`: plan from the state plus gamma dt times the
         motion the plant still owes the last command (0: the measured state, as printed).
+    heading_weight : weight of :func:`heading_cost` in c(H): the candidate's base heading against
+        the direction the reference moves over the horizon (0: off).
     """
 
     tau: float | None
@@ -113,17 +115,19 @@ class Variant:
     relinearise: bool
     spread: bool
     lag_gain: float
+    heading_weight: float
 
 
 VARIANTS: dict[str, Variant] = {
     "paper": Variant(tau=None, solver="closed_form", carry_over=False, price="kappa", limit_weight=0.0,
-                     relinearise=False, spread=False, lag_gain=0.0),
+                     relinearise=False, spread=False, lag_gain=0.0, heading_weight=0.0),
     "darc": Variant(tau=0.5, solver="qp", carry_over=True, price="executed", limit_weight=0.3,
-                    relinearise=False, spread=True, lag_gain=0.5),
+                    relinearise=False, spread=True, lag_gain=0.5, heading_weight=0.3),
 }
 """The paper's literal method and the product's default (docs/DECISIONS.md, decision 9)."""
 
-VARIANT_FIELDS = ("tau", "solver", "carry_over", "price", "limit_weight", "relinearise", "spread", "lag_gain")
+VARIANT_FIELDS = ("tau", "solver", "carry_over", "price", "limit_weight", "relinearise", "spread", "lag_gain",
+                  "heading_weight")
 """PlannerConfig fields whose None means 'as the variant says'."""
 
 POSE_TOL = 1e-4
@@ -133,6 +137,10 @@ generator's tolerance; the CVAE's refinement lands within 1e-9)."""
 
 FINISH_TOL = 1e-3
 """A transition with at most this much left (rad, max-abs) is finished in one step."""
+
+HEADING_MIN = 1e-3
+"""Reference displacement (m) over the horizon below which :func:`heading_cost` has no
+direction to align with and is zero (a human standing still)."""
 
 LAG_TOL = 1e-9
 """Owed motion (rad/s or m/s, max-abs) below which the plant counts as having executed the last
@@ -188,6 +196,7 @@ class PlannerConfig:
     relinearise: bool | None = None
     spread: bool | None = None
     lag_gain: float | None = None
+    heading_weight: float | None = None
     limit_margin: float = 0.3
     transition_speed: float = 0.5
 
@@ -223,6 +232,8 @@ class PlannerConfig:
                 raise DarcValueError(f"{name}: expected a bool but found {getattr(self, name)!r}")
         if not (np.isfinite(self.limit_weight) and self.limit_weight >= 0):
             raise DarcValueError(f"limit_weight: expected a finite value >= 0 but found {self.limit_weight}")
+        if not (np.isfinite(self.heading_weight) and self.heading_weight >= 0):
+            raise DarcValueError(f"heading_weight: expected a finite value >= 0 but found {self.heading_weight}")
         if not (np.isfinite(self.lag_gain) and 0 <= self.lag_gain <= 1):
             raise DarcValueError(f"lag_gain: expected a value in [0, 1] but found {self.lag_gain}")
         if not (np.isfinite(self.limit_margin) and self.limit_margin > 0):
@@ -336,6 +347,24 @@ def limit_barrier(theta_bar: np.ndarray, model: FetchModel, margin: float) -> np
     return np.sum(np.clip(1.0 - m / margin, 0.0, None) ** 2, axis=1)
 
 
+def heading_cost(theta_bar: np.ndarray, r_window: np.ndarray, weight: float) -> np.ndarray:
+    """``weight wrap(phi_bar - psi)^2`` (N,): each candidate's base heading phi_bar against psi,
+    the direction of the reference's horizontal motion over the horizon.
+
+    theta_bar : (N, 8), r_window : (H+1, 6) -> (N,). psi is the heading of
+    ``r_window[H, :2] - r_window[1, :2]`` (the nominal or forecast poses, not the noisy
+    observation r(0)); zero when that is shorter than :data:`HEADING_MIN` (H = 1 included). The
+    base moves only along its heading (eq. (2)); J* over a horizon of H steps, with B held at
+    theta_bar, does not see what a heading turned away from the walk costs beyond it
+    (docs/DECISIONS.md, decision 9).
+    """
+    dxy = r_window[-1, :2] - r_window[1, :2] if len(r_window) > 1 else np.zeros(2)
+    if weight == 0 or float(np.hypot(dxy[0], dxy[1])) < HEADING_MIN:
+        return np.zeros(len(theta_bar))
+    psi = np.arctan2(dxy[1], dxy[0])
+    return weight * wrap_angle(theta_bar[:, 0] - psi) ** 2
+
+
 @functools.lru_cache(maxsize=1 << 14)  # a grid worker meets each (seed, step) once per PO method, Q and eta
 def candidate_seed(seed: int, step: int) -> int:
     """The integer seed of step ``step``'s candidate draw in an episode seeded ``seed``.
@@ -440,16 +469,17 @@ class Planner:
                 J_star = riccati.evaluate_compiled(B, d, e0, self.weights, self.dist, cH, Rinv=self._Rinv)
             else:
                 J_star = self._evaluate(B, d, e0, self.weights, self.dist, cH)
-        extra = self.variant_terminal(cand, theta0)
+        extra = self.variant_terminal(cand, theta0, r_window)
         if extra is not None:
             J_star, cH = J_star + extra, cH + extra
         return Evaluation(J_star, int(np.argmin(J_star)), B, e0, d, cH)
 
-    def variant_terminal(self, cand: np.ndarray, theta0: np.ndarray) -> np.ndarray | None:
+    def variant_terminal(self, cand: np.ndarray, theta0: np.ndarray, r_window: np.ndarray) -> np.ndarray | None:
         """The variant's part of c(H), (N,): ``dtheta' W dtheta`` (:func:`transition_weight`) with
-        ``price='executed'`` plus ``limit_weight * limit_barrier``; None when neither is on."""
+        ``price='executed'``, plus ``limit_weight * limit_barrier``, plus :func:`heading_cost`
+        against r_window (H+1, 6); None when none is on."""
         cfg = self.config
-        if cfg.price == "kappa" and cfg.limit_weight == 0:
+        if cfg.price == "kappa" and cfg.limit_weight == 0 and cfg.heading_weight == 0:
             return None
         extra = np.zeros(len(cand))
         if cfg.price == "executed":
@@ -457,6 +487,8 @@ class Planner:
             extra += np.einsum("ni,ij,nj->n", delta, self._W, delta)
         if cfg.limit_weight > 0:
             extra += cfg.limit_weight * limit_barrier(cand, self.model, cfg.limit_margin)
+        if cfg.heading_weight > 0:
+            extra += heading_cost(cand, r_window, cfg.heading_weight)
         return extra
 
     # ------------------------------------------------------------------ candidates
