@@ -19,7 +19,10 @@ import logging
 import os
 import sys
 
-import numpy as np
+from services.runtime.affinity import one_blas_thread
+
+one_blas_thread(os.environ)  # before numpy loads BLAS: `darc run` computes as the services do
+import numpy as np  # noqa: E402
 
 from services.domain.errors import DarcValueError
 

@@ -31,7 +31,7 @@ from services.domain.scenario import SCENARIOS
 from services.runtime.config import ConfigError
 from services.runtime.transport import CONNECT_RETRY, TransportConfig, loopback
 from services.domain.candidates import LATE_CANDIDATES
-from services.runtime.affinity import add_sched_args
+from services.runtime.affinity import BLAS_THREADS, add_sched_args, one_blas_thread  # noqa: F401 (BLAS_THREADS re-exported)
 from services.upconfig import SHORTCUTS, render, resolve
 
 log = logging.getLogger(__name__)
@@ -93,17 +93,9 @@ def started_services(a: argparse.Namespace) -> tuple[str, ...]:
     return viz + ("sampler", "predictor", "planner") + plant
 
 
-BLAS_THREADS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
-"""One BLAS thread per service unless the user set otherwise: a service answers one message at a
-time, and a BLAS pool spinning beside it (the sampler's 200-sample decoder crosses OpenBLAS's
-threading threshold) only takes the other services' CPU."""
-
-
 def service_env() -> dict:
-    env = dict(os.environ)
-    for k in BLAS_THREADS:
-        env.setdefault(k, "1")
-    return env
+    """This environment with one BLAS thread per service (:data:`BLAS_THREADS`) unless set."""
+    return one_blas_thread(dict(os.environ))
 
 
 def check_ports(base_port: int, names) -> None:

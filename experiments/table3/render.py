@@ -65,22 +65,25 @@ dt/tau of what is left per step, capped at half of each joint's velocity limit a
 the current end-effector pose; (3) the previous step's theta_bar* stays a candidate; (4) a
 per-joint limit barrier in c(H) (weight 0.3, from 0.3 rad of a limit); (5) the chosen
 candidate's inputs come from a QP over the velocity and joint-position limits whenever the
-closed form would break one. The plant, eq. (20) and its weights (R = I9, kappa = 1) are the same
-for both variants.
+closed form would break one; (6) a heading term in c(H), `0.3 wrap(phi_bar - psi)^2`, psi the
+direction of the reference's horizontal motion from r~(1) to r~(H) (the base moves only along
+its heading, and J* over H steps does not see what a heading turned from the walk costs after
+them). The plant, eq. (20) and its weights (R = I9, kappa = 1) are the same for both variants.
 """
 
 VARIANT_MISSES = """**Why the targets are missed where they are** (docs/DECISIONS.md §9 has the measurements).
-On trajectory A no configuration is measurably better for tracking: the base's forward motion and
-the human's one-step noise set the cost, and the six methods end within 0.5 % of each other, so
-'PO-HU lowest' is a coin toss there and PO-HU(20) pays a little for the small transitions it
-takes (on scenario version 1, +0.24-0.25 on A_N at eta 0.3 over 10 seeds: the J* gains it switches
-for, a median 0.002 of J* for |dtheta| ~ 0.01 rad, do not materialise while the transition's charge
-does). Tried against it and dropped: a fixed price for starting a transition, J* with B along the
-transition path, the transition price x3 and x10 (A at best equal to NPO-HU, B worse by 3-6). On
-trajectory B PO-HU, PO-HU(1) and pPO-HU beat NPO-HU. On scenario version 1 the std and
-worst-episode targets failed only in B's eta = 0.6 cells, on seed 1, whose handle left the arm's
-reach; scenario version 2 (docs/DECISIONS.md §10) keeps every seed 0-99 within reach, and the
-spread targets are then met in the cells above.
+On trajectory A a pose change pays only where it leaves the base's heading along the walk
+(replayed choices: +0.08 each on B, about nothing on A, against J* gains 20-50x smaller), and
+J* over H steps, with B held, does not see it. The heading term of c(H) (item 6) prices the
+base's heading against the direction the reference moves over the horizon. With the known
+path (A_N) that direction is read off 0.7 s of the path, and PO-HU(20) is then below NPO-HU in
+every A_N cell and the lowest of the six. With the LSTM forecast (A_P, H = 4) it is read off
+0.3 s of forecast, and the term does not help there. Over 16 seeds, A_P's NPO - PO went from
+-0.13 to -0.21 at eta 0.3 and from -0.34 to -0.85 at eta 0.6; before the term the 100-trial grid
+gave A_P -0.12 to -0.41 (two of four cells within the target). The A_P cells are where the
+targets are missed. On trajectory B, PO-HU, PO-HU(1) and pPO-HU beat NPO-HU. Scenario version 2
+(docs/DECISIONS.md §10) keeps every seed 0-99 within reach, and the spread targets are met in
+every cell.
 """
 
 TABLE4_NOTE = """Our tracking error hardly depends on H. It is set by the human's one-step random move w(k):

@@ -25,6 +25,23 @@ control thread woken while another thread of the same process holds the GIL wait
 this long (Python's default is 5 ms, half a 100 Hz period)."""
 
 
+BLAS_THREADS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+"""One BLAS thread per process unless the user set otherwise: a service answers one message at a
+time, and a BLAS pool spinning beside it (the sampler's 200-sample decoder crosses OpenBLAS's
+threading threshold) only takes the other services' CPU. It also fixes the rounding: on an
+AVX-512 machine (AMD EPYC) OpenBLAS's threaded decode differs from its one-thread decode in
+the last bits, the refinement onto the pose carries that to about 1e-8 rad, and an in-process
+episode then differs from the same episode over the services by ~1e-8 of C_total."""
+
+
+def one_blas_thread(env: dict) -> dict:
+    """``env`` with each of :data:`BLAS_THREADS` set to 1 where it is not set (returns it).
+    BLAS reads them when it loads: apply before numpy is imported."""
+    for k in BLAS_THREADS:
+        env.setdefault(k, "1")
+    return env
+
+
 def pin_one_core() -> bool:
     """Pin this process to its first allowed CPU; False where the OS does not allow it."""
     try:
