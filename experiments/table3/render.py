@@ -66,22 +66,24 @@ the current end-effector pose; (3) the previous step's theta_bar* stays a candid
 per-joint limit barrier in c(H) (weight 0.3, from 0.3 rad of a limit); (5) the chosen
 candidate's inputs come from a QP over the velocity and joint-position limits whenever the
 closed form would break one; (6) a heading term in c(H), `0.3 wrap(phi_bar - psi)^2`, psi the
-direction of the reference's horizontal motion from r~(1) to r~(H) (the base moves only along
-its heading, and J* over H steps does not see what a heading turned from the walk costs after
-them). The plant, eq. (20) and its weights (R = I9, kappa = 1) are the same for both variants.
+direction of the reference's horizontal motion from r~(1) to r~(H) (what a pose change is worth
+is set mostly after the horizon, by where it leaves the base's heading, which J* does not see). The plant, eq. (20) and its weights (R = I9, kappa = 1) are the same for both variants.
 """
 
 VARIANT_MISSES = """**Why the targets are missed where they are** (docs/DECISIONS.md §9 has the measurements).
-On trajectory A a pose change pays only where it leaves the base's heading along the walk
-(replayed choices: +0.08 each on B, about nothing on A, against J* gains 20-50x smaller), and
-J* over H steps, with B held, does not see it. The heading term of c(H) (item 6) prices the
-base's heading against the direction the reference moves over the horizon. With the known
-path (A_N) that direction is read off 0.7 s of the path, and PO-HU(20) is then below NPO-HU in
-every A_N cell and the lowest of the six. With the LSTM forecast (A_P, H = 4) it is read off
-0.3 s of forecast, and the term does not help there. Over 16 seeds, A_P's NPO - PO went from
--0.13 to -0.21 at eta 0.3 and from -0.34 to -0.85 at eta 0.6; before the term the 100-trial grid
-gave A_P -0.12 to -0.41 (two of four cells within the target). The A_P cells are where the
-targets are missed. On trajectory B, PO-HU, PO-HU(1) and pPO-HU beat NPO-HU. Scenario version 2
+What a pose change is worth is set mostly after the horizon, by where it leaves the base's
+heading (replayed choices: +0.08 each on B, about nothing on A, against J* gains 20-50x
+smaller), and J* over H steps, with B held, does not see it. The heading term of c(H) (item 6)
+prices the heading against the direction the reference moves over the horizon. With the
+nominal path (A_N) that direction leaves out the human's mean drift (about -33 degrees off the
+walk on A). A fixed world heading does as well there, so on A the term works as an anchor for
+the heading: PO-HU(20) is below NPO-HU in every A_N cell and the lowest of the six. With the
+LSTM forecast (A_P) the direction is the forecast's, drift included, read off 0.3 s, and the
+term does not help. Over 16 seeds, A_P's NPO - PO went from -0.13 to -0.21 at eta 0.3 and from
+-0.34 to -0.85 at eta 0.6; before the term the 100-trial grid gave A_P -0.12 to -0.41 (two of
+four cells within the target). The A_P cells are where the targets are missed; the forecast's
+direction with the drift taken out gave +0.94 on A_P over 6 seeds, not yet explained or run on
+the grid. On trajectory B, PO-HU, PO-HU(1) and pPO-HU beat NPO-HU. Scenario version 2
 (docs/DECISIONS.md §10) keeps every seed 0-99 within reach, and the spread targets are met in
 every cell.
 """

@@ -353,10 +353,10 @@ def heading_cost(theta_bar: np.ndarray, r_window: np.ndarray, weight: float) -> 
 
     theta_bar : (N, 8), r_window : (H+1, 6) -> (N,). psi is the heading of
     ``r_window[H, :2] - r_window[1, :2]`` (the nominal or forecast poses, not the noisy
-    observation r(0)); zero when that is shorter than :data:`HEADING_MIN` (H = 1 included). The
-    base moves only along its heading (eq. (2)); J* over a horizon of H steps, with B held at
-    theta_bar, does not see what a heading turned away from the walk costs beyond it
-    (docs/DECISIONS.md, decision 9).
+    observation r(0)); zero when that is shorter than :data:`HEADING_MIN` (H = 1 included). What a
+    pose change is worth is set mostly after the horizon, by where it leaves the base's heading,
+    which J* over H steps does not see; on trajectory A the term acts as an anchor for the
+    heading (docs/DECISIONS.md, decision 9, "What J* does not see beyond its horizon").
     """
     dxy = r_window[-1, :2] - r_window[1, :2] if len(r_window) > 1 else np.zeros(2)
     if weight == 0 or float(np.hypot(dxy[0], dxy[1])) < HEADING_MIN:
