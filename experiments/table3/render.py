@@ -76,8 +76,9 @@ heading (replayed choices: +0.08 each on B, about nothing on A, against J* gains
 smaller), and J* over H steps, with B held, does not see it. The heading term of c(H) (item 6)
 prices the heading against the direction the reference moves over the horizon. With the
 nominal path (A_N) that direction leaves out the human's mean drift (about -33 degrees off the
-walk on A). A fixed world heading does as well there, so on A the term works as an anchor for
-the heading: PO-HU(20) is below NPO-HU in every A_N cell and the lowest of the six. With the
+walk on A). A fixed world heading does as well there, unless it points left of the walk, so
+on A the term works as a preference for headings not left of the walk (why is not worked out).
+PO-HU(20) is then below NPO-HU in every A_N cell and the lowest of the six. With the
 LSTM forecast (A_P) the direction is the forecast's, drift included, read off 0.3 s, and the
 term does not help. Over 16 seeds, A_P's NPO - PO went from -0.13 to -0.21 at eta 0.3 and from
 -0.34 to -0.85 at eta 0.6; before the term the 100-trial grid gave A_P -0.12 to -0.41 (two of

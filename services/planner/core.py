@@ -355,8 +355,9 @@ def heading_cost(theta_bar: np.ndarray, r_window: np.ndarray, weight: float) -> 
     ``r_window[H, :2] - r_window[1, :2]`` (the nominal or forecast poses, not the noisy
     observation r(0)); zero when that is shorter than :data:`HEADING_MIN` (H = 1 included). What a
     pose change is worth is set mostly after the horizon, by where it leaves the base's heading,
-    which J* over H steps does not see; on trajectory A the term acts as an anchor for the
-    heading (docs/DECISIONS.md, decision 9, "What J* does not see beyond its horizon").
+    which J* over H steps does not see; on trajectory A the term works as a preference for
+    headings not left of the walk (docs/DECISIONS.md, decision 9, "What J* does not see beyond
+    its horizon").
     """
     dxy = r_window[-1, :2] - r_window[1, :2] if len(r_window) > 1 else np.zeros(2)
     if weight == 0 or float(np.hypot(dxy[0], dxy[1])) < HEADING_MIN:
