@@ -21,7 +21,7 @@ import sys
 
 from services.runtime.affinity import one_blas_thread
 
-one_blas_thread(os.environ)  # before numpy loads BLAS: `darc run` computes as the services do
+one_blas_thread(os.environ)  # before numpy loads BLAS: every command (`darc run` too) computes as the services do
 import numpy as np  # noqa: E402
 
 from services.domain.errors import DarcValueError

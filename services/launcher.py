@@ -31,7 +31,7 @@ from services.domain.scenario import SCENARIOS
 from services.runtime.config import ConfigError
 from services.runtime.transport import CONNECT_RETRY, TransportConfig, loopback
 from services.domain.candidates import LATE_CANDIDATES
-from services.runtime.affinity import BLAS_THREADS, add_sched_args, one_blas_thread  # noqa: F401 (BLAS_THREADS re-exported)
+from services.runtime.affinity import add_sched_args, one_blas_thread
 from services.upconfig import SHORTCUTS, render, resolve
 
 log = logging.getLogger(__name__)
@@ -94,7 +94,7 @@ def started_services(a: argparse.Namespace) -> tuple[str, ...]:
 
 
 def service_env() -> dict:
-    """This environment with one BLAS thread per service (:data:`BLAS_THREADS`) unless set."""
+    """This environment with one BLAS thread per service (``affinity.BLAS_THREADS``) unless set."""
     return one_blas_thread(dict(os.environ))
 
 

@@ -251,7 +251,8 @@ def test_busy_load_ends_by_itself_at_its_deadline():
 
 
 def test_services_start_with_one_blas_thread_unless_the_user_set_it(monkeypatch):
-    from services.launcher import BLAS_THREADS, service_env
+    from services.launcher import service_env
+    from services.runtime.affinity import BLAS_THREADS
 
     for k in BLAS_THREADS:
         monkeypatch.delenv(k, raising=False)

@@ -152,12 +152,9 @@ def test_heading_weight_sets_the_choice_not_the_tracking(model):
     big = Planner(PlannerConfig(heading_weight=1e4), model=model).evaluate(cand, THETA0, np.zeros(2), win)
     d = lambda ev: abs(wrap_angle(cand[ev.index, 0] - psi))  # noqa: E731
     assert d(big) <= d(off) and d(big) == pytest.approx(np.min(np.abs(wrap_angle(cand[:, 0] - psi))))
-    for w in (0.0, 0.3):
-        pl = Planner(PlannerConfig(method="NPO-HU", heading_weight=w, lag_gain=0.0), model=model)
-        u = pl.plan(THETA0, np.zeros(2), win).u
-        if w == 0.0:
-            u_ref = u
-    assert np.array_equal(u, u_ref)
+    u = [Planner(PlannerConfig(method="NPO-HU", heading_weight=w, lag_gain=0.0), model=model)
+         .plan(THETA0, np.zeros(2), win).u for w in (0.0, 0.3)]
+    assert np.array_equal(u[0], u[1])
 
 
 def test_heading_weight_is_darcs_and_checked():

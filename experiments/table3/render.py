@@ -67,7 +67,8 @@ per-joint limit barrier in c(H) (weight 0.3, from 0.3 rad of a limit); (5) the c
 candidate's inputs come from a QP over the velocity and joint-position limits whenever the
 closed form would break one; (6) a heading term in c(H), `0.3 wrap(phi_bar - psi)^2`, psi the
 direction of the reference's horizontal motion from r~(1) to r~(H) (what a pose change is worth
-is set mostly after the horizon, by where it leaves the base's heading, which J* does not see). The plant, eq. (20) and its weights (R = I9, kappa = 1) are the same for both variants.
+is set mostly after the horizon, by where it leaves the base's heading, which J* does not see).
+The plant, eq. (20) and its weights (R = I9, kappa = 1) are the same for both variants.
 """
 
 VARIANT_MISSES = """**Why the targets are missed where they are** (docs/DECISIONS.md §9 has the measurements).

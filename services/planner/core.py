@@ -359,7 +359,7 @@ def heading_cost(theta_bar: np.ndarray, r_window: np.ndarray, weight: float) -> 
     headings not left of the walk (docs/DECISIONS.md, decision 9, "What J* does not see beyond
     its horizon").
     """
-    dxy = r_window[-1, :2] - r_window[1, :2] if len(r_window) > 1 else np.zeros(2)
+    dxy = r_window[-1, :2] - r_window[1, :2]  # H >= 1 (riccati.check_horizon): two rows at least
     if weight == 0 or float(np.hypot(dxy[0], dxy[1])) < HEADING_MIN:
         return np.zeros(len(theta_bar))
     psi = np.arctan2(dxy[1], dxy[0])
