@@ -140,6 +140,39 @@ def test_heading_cost_is_zero_without_a_direction():
     assert np.all(heading_cost(cand, _walk(0.5, speed=2 * HEADING_MIN / 0.7), 0.3)[1:] > 0)
 
 
+@pytest.mark.parametrize("psi", [0.0, 1.2, -2.9])
+def test_heading_cost_takes_the_windows_drift_out(psi):
+    """Closed form: a window that also drifts by d per step (a forecast that learned the drift)
+    gives, with ``drift_xy = d``, the drift-free window's psi; without it, the drifted one's."""
+    d = np.array([0.0035, 0.0055])
+    walk = _walk(psi)
+    drifted = walk.copy()
+    drifted[:, :2] += np.arange(len(walk))[:, None] * d
+    cand = np.zeros((3, 8))
+    cand[:, 0] = psi + np.array([0.0, 0.4, -0.7])
+    assert heading_cost(cand, drifted, 0.3, d) == pytest.approx(heading_cost(cand, walk, 0.3), abs=1e-12)
+    dxy = drifted[-1, :2] - drifted[1, :2]
+    psi_drifted = np.arctan2(dxy[1], dxy[0])
+    assert heading_cost(cand, drifted, 0.3) == pytest.approx(0.3 * wrap_angle(cand[:, 0] - psi_drifted) ** 2)
+    assert abs(wrap_angle(psi_drifted - psi)) > 0.05  # the drift turns the window's direction
+
+
+def test_a_forecast_planner_aims_at_the_design_path(model):
+    """drift 'mean' (a forecast window holding D alpha per step) takes the true drift out of psi;
+    drift 'add' (the nominal window, drift-free) takes nothing out. So the two planners price
+    the same candidates alike on the same walk, one seen with its drift, one without."""
+    rng = np.random.default_rng(7)
+    cand = np.vstack([THETA0, same_pose(model, THETA0, 8, rng)])
+    fc = Planner(PlannerConfig(H=4, drift="mean"), model=model)
+    nom = Planner(PlannerConfig(H=4, drift="add"), model=model)
+    Da = fc.dist_true.D @ fc.dist_true.alpha
+    assert nom._window_drift is None and np.array_equal(fc._window_drift, Da[:2])
+    walk = _walk(0.4, H=4)
+    drifted = walk.copy()
+    drifted[:, :2] += np.arange(5)[:, None] * Da[:2]
+    assert fc.variant_terminal(cand, THETA0, drifted) == pytest.approx(nom.variant_terminal(cand, THETA0, walk), abs=1e-12)
+
+
 def test_heading_weight_sets_the_choice_not_the_tracking(model):
     """Among candidates on one pose, a heading weight moves the argmin toward the walk's
     direction; with a single candidate (NPO) the plan's command is the same with or without it."""
@@ -158,7 +191,7 @@ def test_heading_weight_sets_the_choice_not_the_tracking(model):
 
 
 def test_heading_weight_is_darcs_and_checked():
-    assert PlannerConfig().heading_weight == 0.3 and PlannerConfig(variant="paper").heading_weight == 0.0
+    assert PlannerConfig().heading_weight == 0.2 and PlannerConfig(variant="paper").heading_weight == 0.0
     with pytest.raises(DarcValueError, match="heading_weight: expected a finite value >= 0 but found -1"):
         PlannerConfig(heading_weight=-1.0)
 
@@ -244,7 +277,8 @@ def test_choice_does_not_flip_on_identical_inputs(model):
 def test_carry_over_state_reset_and_stateless_requests(model):
     rng = np.random.default_rng(6)
     win = window(model, 8, rng)
-    pl = make_planner(PlannerConfig(lag_gain=0.0), model, seed=0)  # the same state each plan: nothing owed
+    # the same state each plan (nothing owed), and no heading pull on the choice
+    pl = make_planner(PlannerConfig(lag_gain=0.0, heading_weight=0.0), model, seed=0)
     cand = np.vstack([THETA0, same_pose(model, THETA0, 1, rng, sigma=0.3)])
     pl.plan(THETA0, np.zeros(2), win, candidates=cand)
     assert pl.target is None  # explicit candidates (the plan queryable) keep no state

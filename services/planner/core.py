@@ -122,7 +122,7 @@ VARIANTS: dict[str, Variant] = {
     "paper": Variant(tau=None, solver="closed_form", carry_over=False, price="kappa", limit_weight=0.0,
                      relinearise=False, spread=False, lag_gain=0.0, heading_weight=0.0),
     "darc": Variant(tau=0.5, solver="qp", carry_over=True, price="executed", limit_weight=0.3,
-                    relinearise=False, spread=True, lag_gain=0.5, heading_weight=0.3),
+                    relinearise=False, spread=True, lag_gain=0.5, heading_weight=0.2),
 }
 """The paper's literal method and the product's default (docs/DECISIONS.md, decision 9)."""
 
@@ -347,19 +347,23 @@ def limit_barrier(theta_bar: np.ndarray, model: FetchModel, margin: float) -> np
     return np.sum(np.clip(1.0 - m / margin, 0.0, None) ** 2, axis=1)
 
 
-def heading_cost(theta_bar: np.ndarray, r_window: np.ndarray, weight: float) -> np.ndarray:
+def heading_cost(theta_bar: np.ndarray, r_window: np.ndarray, weight: float,
+                 drift_xy: np.ndarray | None = None) -> np.ndarray:
     """``weight wrap(phi_bar - psi)^2`` (N,): each candidate's base heading phi_bar against psi,
-    the direction of the reference's horizontal motion over the horizon.
+    the direction of the reference's horizontal motion over the horizon, less the human's mean drift.
 
-    theta_bar : (N, 8), r_window : (H+1, 6) -> (N,). psi is the heading of
-    ``r_window[H, :2] - r_window[1, :2]`` (the nominal or forecast poses, not the noisy
-    observation r(0)); zero when that is shorter than :data:`HEADING_MIN` (H = 1 included). What a
-    pose change is worth is set mostly after the horizon, by where it leaves the base's heading,
-    which J* over H steps does not see; on trajectory A the term works as a preference for
-    headings not left of the walk (docs/DECISIONS.md, decision 9, "What J* does not see beyond
-    its horizon").
+    theta_bar : (N, 8), r_window : (H+1, 6), drift_xy : (2,) or None -> (N,). psi is the heading of
+    ``r_window[H, :2] - r_window[1, :2] - (H - 1) drift_xy`` (the nominal or forecast poses, not
+    the noisy observation r(0)): ``drift_xy`` is the mean drift per step that the window holds
+    (``D alpha`` of a forecast that learned it, drift 'mean'; zero for the nominal path, which
+    leaves it out), so psi is the design path's direction either way. Zero when that motion is
+    shorter than :data:`HEADING_MIN` (H = 1 included). What a pose change is worth is set mostly
+    after the horizon, by where it leaves the base's heading, which J* over H steps does not see
+    (docs/DECISIONS.md, decision 9, "What J* does not see beyond its horizon").
     """
     dxy = r_window[-1, :2] - r_window[1, :2]  # H >= 1 (riccati.check_horizon): two rows at least
+    if drift_xy is not None:
+        dxy = dxy - (len(r_window) - 2) * np.asarray(drift_xy, dtype=float)
     if weight == 0 or float(np.hypot(dxy[0], dxy[1])) < HEADING_MIN:
         return np.zeros(len(theta_bar))
     psi = np.arctan2(dxy[1], dxy[0])
@@ -407,6 +411,8 @@ class Planner:
         self._evaluate = riccati.EVALUATORS[config.evaluator]
         self._DSD = np.ascontiguousarray(self.dist.D @ self.dist.Sigma @ self.dist.D.T)
         self._Dalpha = self.dist.D @ self.dist.alpha  # d(k)'s drift term (riccati.increments)
+        # the mean drift per step a forecast window holds (drift 'mean'); the nominal one has none
+        self._window_drift = (self.dist_true.D @ self.dist_true.alpha)[:2] if config.drift == "mean" else None
         self._u_lo = -self.model.limits.u_max
         self._fused = FusedEvaluator(self.model) if config.evaluator == "compiled" else None
         self.step = 0
@@ -489,7 +495,7 @@ class Planner:
         if cfg.limit_weight > 0:
             extra += cfg.limit_weight * limit_barrier(cand, self.model, cfg.limit_margin)
         if cfg.heading_weight > 0:
-            extra += heading_cost(cand, r_window, cfg.heading_weight)
+            extra += heading_cost(cand, r_window, cfg.heading_weight, self._window_drift)
         return extra
 
     # ------------------------------------------------------------------ candidates
