@@ -309,6 +309,11 @@ class _Watch:
         self.session.close()
 
 
+REPORT_GRACE_S = 10.0
+"""Longest wait, once the simulator has exited, for its episode report to arrive (it waits
+for this session's subscriber before it publishes, so the report is on its way)."""
+
+
 def _wait_episode(a: argparse.Namespace, la: Launcher, w: _Watch, stop_requested: threading.Event) -> int | None:
     """Start the services and wait for the episode report; an exit code on failure, else None."""
     t0 = time.monotonic()
@@ -320,7 +325,7 @@ def _wait_episode(a: argparse.Namespace, la: Launcher, w: _Watch, stop_requested
             print(f"darc up: service(s) exited early: {dead}; logs in {la.logdir}", file=sys.stderr)
             return 1
         if la.procs["simulator"].poll() is not None and not w.done.is_set():
-            w.done.wait(1.0)
+            w.done.wait(REPORT_GRACE_S)  # returns as soon as the report is in
             if not w.result:
                 print(f"darc up: the simulator ended without an episode report; logs in {la.logdir}", file=sys.stderr)
                 return 1

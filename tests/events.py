@@ -36,22 +36,10 @@ def until(pred: Callable[[], object], timeout: float, what: str, poll: float = 0
 def matched(entity, timeout: float = 30.0, what: str = "") -> None:
     """Block until a publisher (querier) has a matching subscriber (queryable): the other
     side's declaration has reached this session, so the next put (get) is not lost."""
-    cv = threading.Condition()
-    state = {"up": False}
+    from services.runtime.service import wait_matching
 
-    def on_status(status) -> None:
-        with cv:
-            state["up"] = bool(status.matching)
-            cv.notify_all()
-
-    listener = entity.declare_matching_listener(on_status)
-    try:
-        with cv:
-            state["up"] = state["up"] or bool(entity.matching_status.matching)
-            if not cv.wait_for(lambda: state["up"], timeout):
-                raise AssertionError(f"no match for {what or entity.key_expr} within {timeout} s")
-    finally:
-        listener.undeclare()
+    if not wait_matching(entity, timeout):
+        raise AssertionError(f"no match for {what or entity.key_expr} within {timeout} s")
 
 
 def wait_line(proc, text: str, timeout: float = 60.0) -> None:

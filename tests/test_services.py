@@ -372,3 +372,30 @@ def test_latest_only_subscription_hands_over_the_newest_sample():
     assert seen == [0, 10]
     assert health["rejected_by_reason"] == {"superseded": 9.0, "decode": 1.0}
     assert health["msgs_in"] == 11  # all valid; 9 of them replaced while waiting
+
+
+def test_wait_matching_sees_a_late_subscriber():
+    """A publisher's ``wait_matching`` is False while nobody subscribes and True once a
+    subscriber in another session appears (the simulator waits so before its episode report)."""
+    import threading
+
+    import zenoh
+
+    from services.runtime.service import Service
+
+    base = free_base_port()
+    with Service("simulator", "fetch", TransportConfig(listen=(loopback(base),))) as svc:
+        put = svc.publisher("darc/fetch/test/report", "episode", express=False)
+        assert put.wait_matching(0.05) is False
+        got = []
+
+        def late() -> None:
+            with zenoh.open(TransportConfig(connect=(loopback(base),)).to_zenoh()) as s:
+                sub = s.declare_subscriber("darc/fetch/test/report", lambda sample: None)
+                got.append(put.wait_matching(30.0))
+                sub.undeclare()
+
+        t = threading.Thread(target=late)
+        t.start()
+        t.join(60.0)
+    assert got == [True]

@@ -92,6 +92,27 @@ def _size(payload) -> int:
     return 0 if payload is None else len(payload)
 
 
+
+def wait_matching(entity, timeout: float) -> bool:
+    """Block until ``entity`` (a publisher or querier) has a matching subscriber (queryable),
+    i.e. the other side's declaration has reached this session, or ``timeout`` s pass; True if
+    it has. An event wait: it returns as soon as the match is seen."""
+    cv = threading.Condition()
+    up = [False]
+
+    def on_status(status) -> None:
+        with cv:
+            up[0] = bool(status.matching)
+            cv.notify_all()
+
+    listener = entity.declare_matching_listener(on_status)
+    try:
+        with cv:
+            up[0] = up[0] or bool(entity.matching_status.matching)
+            return cv.wait_for(lambda: up[0], timeout)
+    finally:
+        listener.undeclare()
+
 class Service:
     """One service process's Zenoh presence. See the module docstring."""
 
@@ -177,6 +198,7 @@ class Service:
             pub.put(codec.encode({"v": SCHEMA_VERSION, "kind": kind, **msg}, kind))
             self.count_out()
 
+        put.wait_matching = lambda timeout: wait_matching(pub, timeout)  # type: ignore[attr-defined]
         return put
 
     def subscribe(self, key: str, kind: str, handler: Callable[[dict], None], inline: bool = False,

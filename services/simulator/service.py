@@ -163,6 +163,11 @@ def run_loop(svc: Service, loop: EpisodeLoop, publish: Callable[[Observation], N
         publish(loop.observe())
 
 
+REPORT_MATCH_S = 5.0
+"""Longest wait, at the episode's end, for a subscriber to the episode report (none: a
+simulator run on its own; it publishes anyway and exits)."""
+
+
 def serve(cfg: SimulatorConfig, transport: TransportConfig) -> dict | None:
     """Run one episode over Zenoh; return the episode summary (None if stopped early)."""
     model = FetchModel()
@@ -196,7 +201,10 @@ def serve(cfg: SimulatorConfig, transport: TransportConfig) -> dict | None:
         summary = loop.summary()
         if contacts is not None:
             summary["contacts"] = {k: float(v) for k, v in contacts().items()}
-        for _ in range(3):  # the launcher may be a late subscriber: repeat the final report
+        # the launcher (or a tool) may be a late subscriber: wait until one matches, then repeat
+        if not put_episode.wait_matching(REPORT_MATCH_S):
+            log.info("no subscriber to the episode report within %.0f s; publishing it anyway", REPORT_MATCH_S)
+        for _ in range(3):
             put_episode(summary)
             if svc.wait(0.2):
                 break
