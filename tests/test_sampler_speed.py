@@ -219,6 +219,7 @@ def test_integrate_equals_the_statement_it_replaced(fm):
         ref = fm.clip_theta(np.concatenate([[th[0] + 0.1 * uc[1]], th[1:] + 0.1 * uc[2:]]))
         got, got_uc = fm.integrate(th, u, 0.1)
         assert np.array_equal(got, ref) and np.array_equal(got_uc, uc)
+        assert np.array_equal(fm.saturate(u), uc)  # what the plants and the planner's lag memory apply
 
 
 def test_draw_rng_gives_default_rngs_stream_in_every_thread():

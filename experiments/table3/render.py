@@ -65,9 +65,10 @@ dt/tau of what is left per step, capped at half of each joint's velocity limit a
 the current end-effector pose; (3) the previous step's theta_bar* stays a candidate; (4) a
 per-joint limit barrier in c(H) (weight 0.3, from 0.3 rad of a limit); (5) the chosen
 candidate's inputs come from a QP over the velocity and joint-position limits whenever the
-closed form would break one; (6) a heading term in c(H), `0.3 wrap(phi_bar - psi)^2`, psi the
-direction of the reference's horizontal motion from r~(1) to r~(H) (what a pose change is worth
-is set mostly after the horizon, by where it leaves the base's heading, which J* does not see).
+closed form would break one; (6) a heading term in c(H), `0.2 wrap(phi_bar - psi)^2`, psi the
+direction of the design path over the horizon: the reference's horizontal motion from r~(1) to
+r~(H), less the mean drift a forecast window holds (what a pose change is worth is set mostly
+after the horizon, by where it leaves the base's heading, which J* does not see).
 The plant, eq. (20) and its weights (R = I9, kappa = 1) are the same for both variants.
 """
 

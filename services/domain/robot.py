@@ -303,6 +303,10 @@ class FetchModel:
         th[..., b] = np.clip(th[..., b], self._lo_b, self._hi_b)
         return th
 
+    def saturate(self, u: np.ndarray) -> np.ndarray:
+        """u (9,) (or (..., 9)) clipped element-wise to +-``u_max``: the velocity the plant applies."""
+        return np.clip(u, self._neg_u_max, self.limits.u_max)
+
     def integrate(self, theta: np.ndarray, u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """One step of the joint part of eq. (2) under the robot's limits.
 
@@ -312,7 +316,7 @@ class FetchModel:
         steps with this function and the planner predicts the next configuration with it, so
         the two agree to the bit when the plant follows the command.
         """
-        uc = np.clip(u, self._neg_u_max, self.limits.u_max)
+        uc = self.saturate(u)
         th = np.array(theta, dtype=float)
         th[0] += dt * uc[1]
         th[1:] += dt * uc[2:]

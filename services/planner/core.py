@@ -413,7 +413,6 @@ class Planner:
         self._Dalpha = self.dist.D @ self.dist.alpha  # d(k)'s drift term (riccati.increments)
         # the mean drift per step a forecast window holds (drift 'mean'); the nominal one has none
         self._window_drift = (self.dist_true.D @ self.dist_true.alpha)[:2] if config.drift == "mean" else None
-        self._u_lo = -self.model.limits.u_max
         self._fused = FusedEvaluator(self.model) if config.evaluator == "compiled" else None
         self.step = 0
         self.target: np.ndarray | None = None  # theta_bar* of the transition under way (carry_over)
@@ -693,8 +692,7 @@ class Planner:
             left = wrapped_delta(theta_bar, theta0, self.model) - cfg.dt * u_bar
             self.target = theta_bar if np.max(np.abs(left)) > FINISH_TOL else None
         if stateful:
-            lim = self.model.limits.u_max
-            self.last = (self.step, measured[0].copy(), measured[1].copy(), np.clip(u, self._u_lo, lim))
+            self.last = (self.step, measured[0].copy(), measured[1].copy(), self.model.saturate(u))
         t3 = time.perf_counter()
         self.step += 1
         return PlanResult(

@@ -142,7 +142,7 @@ class Simulation:
         u = check_array("u", u, (NU,))
         theta_bar = check_array("theta_bar", theta_bar, (NTHETA,))
         self.state = self.plant.apply(u)
-        applied = np.clip(u, -self.model.limits.u_max, self.model.limits.u_max)
+        applied = self.model.saturate(u)
         e = pose_error(self.state.ee, self.r[t + 1])
         dth = theta_bar - theta
         dth[self.model.limits.continuous] = wrap_angle(dth[self.model.limits.continuous])

@@ -526,8 +526,7 @@ class PhysicsPlant:
     def _drive(self, u: np.ndarray) -> bool:
         """Set the servos' speeds w (9,) [arm (rad/s), right and left wheel (rad/s)] for u (9,);
         True if u was saturated (to ``u_max``, or the wheels to their speed limit)."""
-        umax = self.model.limits.u_max
-        uc = np.clip(u, -umax, umax)
+        uc = self.model.saturate(u)
         wr, wl, scaled = wheel_speeds(float(uc[0]), float(uc[1]), self.wheels)
         self._w = [*uc[2:].tolist(), wr, wl]
         return bool(scaled or np.any(uc != u))
