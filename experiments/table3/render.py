@@ -72,23 +72,21 @@ after the horizon, by where it leaves the base's heading, which J* does not see)
 The plant, eq. (20) and its weights (R = I9, kappa = 1) are the same for both variants.
 """
 
-VARIANT_MISSES = """**Why the targets are missed where they are** (docs/DECISIONS.md §9 has the measurements).
+VARIANT_MISSES = """**Where the targets are missed, and why** (docs/DECISIONS.md §9 has the measurements).
 What a pose change is worth is set mostly after the horizon, by where it leaves the base's
 heading (replayed choices: +0.08 each on B, about nothing on A, against J* gains 20-50x
 smaller), and J* over H steps, with B held, does not see it. The heading term of c(H) (item 6)
-prices the heading against the direction the reference moves over the horizon. With the
-nominal path (A_N) that direction leaves out the human's mean drift (about -33 degrees off the
-walk on A). A fixed world heading does as well there, unless it points left of the walk, so
-on A the term works as a preference for headings not left of the walk (why is not worked out).
-PO-HU(20) is then below NPO-HU in every A_N cell and the lowest of the six. With the
-LSTM forecast (A_P) the direction is the forecast's, drift included, read off 0.3 s, and the
-term does not help. Over 16 seeds, A_P's NPO - PO went from -0.13 to -0.21 at eta 0.3 and from
--0.34 to -0.85 at eta 0.6; before the term the 100-trial grid gave A_P -0.12 to -0.41 (two of
-four cells within the target). The A_P cells are where the targets are missed; the forecast's
-direction with the drift taken out gave +0.94 on A_P over 6 seeds, not yet explained or run on
-the grid. On trajectory B, PO-HU, PO-HU(1) and pPO-HU beat NPO-HU. Scenario version 2
-(docs/DECISIONS.md §10) keeps every seed 0-99 within reach, and the spread targets are met in
-every cell.
+prices the heading against the design path's direction over the horizon: the nominal window's
+motion, or the forecast's with the human's mean drift taken out (about -33 degrees off the walk
+on A). Why the arm wants the base turned right of the walk on A is not worked out: a fixed
+world heading does as well on A_N, unless it points left of the walk. With it, PO-HU(20) is
+not above NPO-HU in any cell, and significantly below in all but A_N, Q 1500, eta 0.6 (p 0.08).
+In the four A_P cells PO-NHU is a little lower still (by 0.02-0.44), so PO-HU(20) is the
+lowest of the six in 12 of 16: there the forecast holds the drift, and PO-HU and PO-NHU differ
+only in the noise term of J*. The heading weight (0.2) is a trade between the plants: the
+kinematic A_N cells gain more at 0.3, the physics plant's A_N loses there (its wheels lag).
+Scenario version 2 (docs/DECISIONS.md §10) keeps every seed 0-99 within reach, and the spread
+targets are met in every cell.
 """
 
 TABLE4_NOTE = """Our tracking error hardly depends on H. It is set by the human's one-step random move w(k):
