@@ -104,7 +104,7 @@ class Variant:
     lag_gain : gamma of :meth:`Planner.lag_start`: plan from the state plus gamma dt times the
         motion the plant still owes the last command (0: the measured state, as printed).
     heading_weight : weight of :func:`heading_cost` in c(H): the candidate's base heading against
-        the direction the reference moves over the horizon (0: off).
+        the design path's direction over the horizon (0: off).
     """
 
     tau: float | None
