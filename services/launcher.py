@@ -309,9 +309,10 @@ class _Watch:
         self.session.close()
 
 
-REPORT_GRACE_S = 10.0
-"""Longest wait, once the simulator has exited, for its episode report to arrive (it waits
-for this session's subscriber before it publishes, so the report is on its way)."""
+REPORT_GRACE_S = 2.0
+"""Longest wait, once the simulator has exited, for its episode report to arrive: it has
+published it by then (after waiting, ``report_wait``, for a subscriber, which may be another
+session's, such as the viz's), so the report is in or on its way."""
 
 
 def _wait_episode(a: argparse.Namespace, la: Launcher, w: _Watch, stop_requested: threading.Event) -> int | None:

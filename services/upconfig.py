@@ -88,6 +88,9 @@ bridge, planner); the sampler and the predictor, which feed it off that path (sp
 draws, the newest forecast), run one below, so a state preempts a draw. ``--rt-priority N``
 sets N for all of them, ``--rt-priority 0`` the normal policy; where the OS refuses SCHED_FIFO a
 service runs as before and says so in its log and health."""
+REPORT_MATCH_S = 5.0
+"""The simulator's ``report_wait`` under ``darc up``: how long it waits at the episode's end for
+a subscriber to its episode report (the launcher's session, or another such as the viz's)."""
 CANDIDATE_WAIT = 0.25
 """In realtime, the fraction of the control period a step waits for its candidate set."""
 SPECULATE_TOL = 5e-3
@@ -182,6 +185,8 @@ def _derive(t: _Tables, a: argparse.Namespace) -> None:
     if "simulator" in t.services and not t.is_set("simulator", "wait_for"):
         others = [s for s in t.services if s != "simulator"]
         t.set("simulator", "wait_for", others, "the started services")
+    if "simulator" in t.services and not t.is_set("simulator", "report_wait"):
+        t.set("simulator", "report_wait", REPORT_MATCH_S, "darc up: its session reads the episode report")
 
 
 def _build(t: _Tables) -> dict[str, object]:

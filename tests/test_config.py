@@ -49,6 +49,8 @@ def test_derived_values_apply_only_where_nobody_set_them(tmp_path):
     c = resolve(up_namespace(backend="lstm"), EPISODE)
     assert c["planner"].drift == "mean" and c["planner"].sampler_timeout == 30.0
     assert set(c["simulator"].wait_for) == {"sampler", "predictor", "planner"}
+    assert c["simulator"].report_wait == 5.0  # darc up's session may join late; on its own: 0
+    assert resolve(up_namespace(config=toml(tmp_path, "[simulator]\nreport_wait = 0.0\n")), EPISODE)["simulator"].report_wait == 0
     c = resolve(up_namespace(backend="lstm", drift="add", clock="realtime"), EPISODE)
     assert c["planner"].drift == "add" and c["planner"].forecast_timeout == 0.05 and c["planner"].sampler_timeout == 0.1
     c = resolve(up_namespace(clock="realtime", rate=100.0), EPISODE)  # forecast: half the period; a draw: one

@@ -220,6 +220,8 @@ def test_integrate_equals_the_statement_it_replaced(fm):
         got, got_uc = fm.integrate(th, u, 0.1)
         assert np.array_equal(got, ref) and np.array_equal(got_uc, uc)
         assert np.array_equal(fm.saturate(u), uc)  # what the plants and the planner's lag memory apply
+    U = rng.uniform(-2, 2, (50, 9)) * lim.u_max
+    assert np.array_equal(fm.saturate(U), np.vstack([fm.saturate(u) for u in U]))
 
 
 def test_draw_rng_gives_default_rngs_stream_in_every_thread():

@@ -376,26 +376,38 @@ def test_latest_only_subscription_hands_over_the_newest_sample():
 
 def test_wait_matching_sees_a_late_subscriber():
     """A publisher's ``wait_matching`` is False while nobody subscribes and True once a
-    subscriber in another session appears (the simulator waits so before its episode report)."""
+    subscriber in another session appears while it waits; the simulator's sliced wait for one
+    (before its episode report) ends at once on a stop request."""
     import threading
 
     import zenoh
 
     from services.runtime.service import Service
+    from services.simulator.service import wait_subscriber
 
     base = free_base_port()
     with Service("simulator", "fetch", TransportConfig(listen=(loopback(base),))) as svc:
         put = svc.publisher("darc/fetch/test/report", "episode", express=False)
         assert put.wait_matching(0.05) is False
-        got = []
+        got, started = [], threading.Event()
 
-        def late() -> None:
-            with zenoh.open(TransportConfig(connect=(loopback(base),)).to_zenoh()) as s:
-                sub = s.declare_subscriber("darc/fetch/test/report", lambda sample: None)
-                got.append(put.wait_matching(30.0))
-                sub.undeclare()
+        def waiter() -> None:
+            started.set()
+            got.append(put.wait_matching(30.0))
 
-        t = threading.Thread(target=late)
+        t = threading.Thread(target=waiter)
         t.start()
-        t.join(60.0)
+        assert started.wait(10.0)
+        with zenoh.open(TransportConfig(connect=(loopback(base),)).to_zenoh()) as s:
+            sub = s.declare_subscriber("darc/fetch/test/report", lambda sample: None)
+            t.join(60.0)
+            assert wait_subscriber(svc, put, 30.0)
+            sub.undeclare()
+        svc.stop()
+
+        class Unasked:
+            def wait_matching(self, timeout):
+                raise AssertionError("a stopping simulator waited for a subscriber")
+
+        assert wait_subscriber(svc, Unasked(), 3600.0) is False
     assert got == [True]

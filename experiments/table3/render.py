@@ -66,7 +66,7 @@ the current end-effector pose; (3) the previous step's theta_bar* stays a candid
 per-joint limit barrier in c(H) (weight 0.3, from 0.3 rad of a limit); (5) the chosen
 candidate's inputs come from a QP over the velocity and joint-position limits whenever the
 closed form would break one; (6) a heading term in c(H), `0.2 wrap(phi_bar - psi)^2`, psi the
-direction of the design path over the horizon: the reference's horizontal motion from r~(1) to
+direction of the nominal path over the horizon: the reference's horizontal motion from r~(1) to
 r~(H), less the mean drift a forecast window holds (what a pose change is worth is set mostly
 after the horizon, by where it leaves the base's heading, which J* does not see).
 The plant, eq. (20) and its weights (R = I9, kappa = 1) are the same for both variants.
@@ -76,7 +76,7 @@ VARIANT_MISSES = """**Where the targets are missed, and why** (docs/DECISIONS.md
 What a pose change is worth is set mostly after the horizon, by where it leaves the base's
 heading (replayed choices: +0.08 each on B, about nothing on A, against J* gains 20-50x
 smaller), and J* over H steps, with B held, does not see it. The heading term of c(H) (item 6)
-prices the heading against the design path's direction over the horizon: the nominal window's
+prices the heading against the nominal path's direction over the horizon: the nominal window's
 motion, or the forecast's with the human's mean drift taken out (about -33 degrees off the walk
 on A). Why the arm wants the base turned right of the walk on A is not worked out: a fixed
 world heading does as well on A_N, unless it points left of the walk. With it, PO-HU(20) is

@@ -104,7 +104,7 @@ class Variant:
     lag_gain : gamma of :meth:`Planner.lag_start`: plan from the state plus gamma dt times the
         motion the plant still owes the last command (0: the measured state, as printed).
     heading_weight : weight of :func:`heading_cost` in c(H): the candidate's base heading against
-        the design path's direction over the horizon (0: off).
+        the nominal path's direction over the horizon (0: off).
     """
 
     tau: float | None
@@ -356,10 +356,13 @@ def heading_cost(theta_bar: np.ndarray, r_window: np.ndarray, weight: float,
     ``r_window[H, :2] - r_window[1, :2] - (H - 1) drift_xy`` (the nominal or forecast poses, not
     the noisy observation r(0)): ``drift_xy`` is the mean drift per step that the window holds
     (``D alpha`` of a forecast that learned it, drift 'mean'; zero for the nominal path, which
-    leaves it out), so psi is the design path's direction either way. Zero when that motion is
-    shorter than :data:`HEADING_MIN` (H = 1 included). What a pose change is worth is set mostly
-    after the horizon, by where it leaves the base's heading, which J* over H steps does not see
-    (docs/DECISIONS.md, decision 9, "What J* does not see beyond its horizon").
+    leaves it out), so psi is the nominal path's (the mean path less the drift) either way.
+    Zero when that motion is shorter than :data:`HEADING_MIN` (H = 1 included). What a pose
+    change is worth is set mostly after the horizon, by where it leaves the base's heading,
+    which J* over H steps does not see (docs/DECISIONS.md, decision 9, "What J* does not see
+    beyond its horizon"). Where the human walks slowly the nominal path moves back by D alpha
+    per step, so psi turns sideways or backwards: on A with H = 8, -119 and -86 degrees at
+    steps 0 and 10, against the walk's +2 and +5 (the same at the end of A and B).
     """
     dxy = r_window[-1, :2] - r_window[1, :2]  # H >= 1 (riccati.check_horizon): two rows at least
     if drift_xy is not None:

@@ -92,7 +92,6 @@ def _size(payload) -> int:
     return 0 if payload is None else len(payload)
 
 
-
 def wait_matching(entity, timeout: float) -> bool:
     """Block until ``entity`` (a publisher or querier) has a matching subscriber (queryable),
     i.e. the other side's declaration has reached this session, or ``timeout`` s pass; True if
@@ -112,6 +111,7 @@ def wait_matching(entity, timeout: float) -> bool:
             return cv.wait_for(lambda: up[0], timeout)
     finally:
         listener.undeclare()
+
 
 class Service:
     """One service process's Zenoh presence. See the module docstring."""
@@ -190,7 +190,8 @@ class Service:
 
     # ------------------------------------------------------------------ pub / sub
     def publisher(self, key: str, kind: str, express: bool = True) -> Callable[[dict], None]:
-        """A function ``put(msg)`` that validates, encodes and publishes ``msg`` on ``key``."""
+        """A function ``put(msg)`` that validates, encodes and publishes ``msg`` on ``key``;
+        ``put.wait_matching(timeout)`` is :func:`wait_matching` on its publisher."""
         pub = self.session.declare_publisher(key, encoding=ENC_MSGPACK, express=express)
         self._decls.append(pub)
 

@@ -51,7 +51,10 @@ class SimulatorConfig(SchedFields):
     step_window : W, a command is applied only if it answers one of the last W + 1 published
     states and its time is not after the newest one's (proto/README.md, Step windows).
     max_missed : an episode that misses more than this fraction of its steps has failed: the
-    simulator says so and exits 3 (default 0.5, :data:`~services.simulator.loop.MAX_MISSED`)."""
+    simulator says so and exits 3 (default 0.5, :data:`~services.simulator.loop.MAX_MISSED`).
+    report_wait : longest wait (s) at the episode's end for a subscriber to the episode report
+    before it goes out (0, the default: at once; ``darc up`` sets
+    ``services.upconfig.REPORT_MATCH_S`` for its own session, which may join late)."""
 
     robot: str = "fetch"
     scenario: str = "A"
@@ -77,6 +80,7 @@ class SimulatorConfig(SchedFields):
     sigma_is_std: bool = True
     step_window: int = STEP_WINDOW
     max_missed: float = MAX_MISSED
+    report_wait: float = 0.0
 
     def __post_init__(self):
         super().__post_init__()
@@ -84,6 +88,9 @@ class SimulatorConfig(SchedFields):
             raise ValueError(f"max_missed: expected a fraction of the steps in [0, 1] but found {self.max_missed!r}")
         if isinstance(self.step_window, bool) or not isinstance(self.step_window, int) or self.step_window < 0:
             raise ValueError(f"step_window: expected an integer >= 0 but found {self.step_window!r}")
+        if isinstance(self.report_wait, bool) or not isinstance(self.report_wait, (int, float)) \
+                or not 0 <= self.report_wait <= 3600:
+            raise ValueError(f"report_wait: expected seconds in [0, 3600] but found {self.report_wait!r}")
         if self.clock not in ("lockstep", "realtime"):
             raise ValueError(f"clock: expected 'lockstep' or 'realtime' but found {self.clock!r}")
         if self.plant not in PLANTS + ("pybullet",):
@@ -163,9 +170,18 @@ def run_loop(svc: Service, loop: EpisodeLoop, publish: Callable[[Observation], N
         publish(loop.observe())
 
 
-REPORT_MATCH_S = 5.0
-"""Longest wait, at the episode's end, for a subscriber to the episode report (none: a
-simulator run on its own; it publishes anyway and exits)."""
+def wait_subscriber(svc: Service, put, timeout: float, slice_s: float = 0.1) -> bool:
+    """Wait up to ``timeout`` s, in slices that a stop request ends, until ``put``'s publisher
+    has a matching subscriber; True if it has."""
+    end = time.monotonic() + timeout
+    while not svc.stopping:
+        left = end - time.monotonic()
+        if left <= 0:
+            return False
+        if put.wait_matching(min(slice_s, left)):
+            return True
+    return False
+
 
 
 def serve(cfg: SimulatorConfig, transport: TransportConfig) -> dict | None:
@@ -201,10 +217,9 @@ def serve(cfg: SimulatorConfig, transport: TransportConfig) -> dict | None:
         summary = loop.summary()
         if contacts is not None:
             summary["contacts"] = {k: float(v) for k, v in contacts().items()}
-        # the launcher (or a tool) may be a late subscriber: wait until one matches, then repeat
-        if not put_episode.wait_matching(REPORT_MATCH_S):
-            log.info("no subscriber to the episode report within %.0f s; publishing it anyway", REPORT_MATCH_S)
-        for _ in range(3):
+        if cfg.report_wait > 0 and not wait_subscriber(svc, put_episode, cfg.report_wait):
+            log.info("no subscriber to the episode report within %.0f s; publishing it anyway", cfg.report_wait)
+        for _ in range(3):  # a late subscriber may still join: repeat the final report
             put_episode(summary)
             if svc.wait(0.2):
                 break
