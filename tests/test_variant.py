@@ -140,14 +140,20 @@ def test_heading_cost_is_zero_without_a_direction():
     assert np.all(heading_cost(cand, _walk(0.5, speed=2 * HEADING_MIN / 0.7), 0.3)[1:] > 0)
 
 
+def _drifted(walk: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """``walk`` (H+1, 6) with a horizontal drift of d (2,) per step added, as a forecast holds it."""
+    out = walk.copy()
+    out[:, :2] += np.arange(len(walk))[:, None] * d
+    return out
+
+
 @pytest.mark.parametrize("psi", [0.0, 1.2, -2.9])
 def test_heading_cost_takes_the_windows_drift_out(psi):
     """Closed form: a window that also drifts by d per step (a forecast that learned the drift)
     gives, with ``drift_xy = d``, the drift-free window's psi; without it, the drifted one's."""
     d = np.array([0.0035, 0.0055])
     walk = _walk(psi)
-    drifted = walk.copy()
-    drifted[:, :2] += np.arange(len(walk))[:, None] * d
+    drifted = _drifted(walk, d)
     cand = np.zeros((3, 8))
     cand[:, 0] = psi + np.array([0.0, 0.4, -0.7])
     assert heading_cost(cand, drifted, 0.3, d) == pytest.approx(heading_cost(cand, walk, 0.3), abs=1e-12)
@@ -157,7 +163,7 @@ def test_heading_cost_takes_the_windows_drift_out(psi):
     assert abs(wrap_angle(psi_drifted - psi)) > 0.05  # the drift turns the window's direction
 
 
-def test_a_forecast_planner_aims_at_the_design_path(model):
+def test_a_forecast_planner_aims_at_the_nominal_path(model):
     """drift 'mean' (a forecast window holding D alpha per step) takes the true drift out of psi;
     drift 'add' (the nominal window, drift-free) takes nothing out. So the two planners price
     the same candidates alike on the same walk, one seen with its drift, one without."""
@@ -168,8 +174,7 @@ def test_a_forecast_planner_aims_at_the_design_path(model):
     Da = fc.dist_true.D @ fc.dist_true.alpha
     assert nom._window_drift is None and np.array_equal(fc._window_drift, Da[:2])
     walk = _walk(0.4, H=4)
-    drifted = walk.copy()
-    drifted[:, :2] += np.arange(5)[:, None] * Da[:2]
+    drifted = _drifted(walk, Da[:2])
     assert fc.variant_terminal(cand, THETA0, drifted) == pytest.approx(nom.variant_terminal(cand, THETA0, walk), abs=1e-12)
 
 

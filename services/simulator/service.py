@@ -183,7 +183,6 @@ def wait_subscriber(svc: Service, put, timeout: float, slice_s: float = 0.1) -> 
     return False
 
 
-
 def serve(cfg: SimulatorConfig, transport: TransportConfig) -> dict | None:
     """Run one episode over Zenoh; return the episode summary (None if stopped early)."""
     model = FetchModel()
