@@ -93,10 +93,12 @@ REPORT_MATCH_S = 5.0
 a subscriber to its episode report (the launcher's session, or another such as the viz's)."""
 CANDIDATE_WAIT = 0.25
 """In realtime, the fraction of the control period a step waits for its candidate set."""
-SPECULATE_TOL = 5e-3
-"""In realtime, the planner's speculate_tol (rad): the physics plant's servo lag between
-integrate(theta0(k), u(k)) and theta0(k+1) is 2e-3 rad at the median, 5e-3 at the 90th
-percentile (a 150-step lockstep episode, ``darc up --trace``; docs/REALTIME.md)."""
+SPECULATE_TOL = 0.03
+"""In realtime, the planner's speculate_tol (rad): how far a state may land from the predicted
+integrate(theta0(k), u(k)) and still use the candidates drawn for that prediction. On the
+physics plant the darc variant's states land 1.9e-3 to 2.5e-3 rad off at the median and at most
+0.014 to 0.023 (``python -m experiments.servo_lag``, A and B, seeds 0-1, 500 steps; the paper
+variant's up to 0.035, with outliers); 0.03 covers them (docs/REALTIME.md)."""
 
 
 def config_class(service: str):

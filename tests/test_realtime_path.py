@@ -21,6 +21,7 @@ from services.planner.control import ControlStep, SourceHealth
 from services.planner.core import Planner, PlannerConfig
 from services.planner.prefetch import CandidatePrefetch
 from services.runtime.affinity import Scheduling, apply_scheduling
+from services.upconfig import SPECULATE_TOL
 from tests.test_planner_control import THETA0, forecast, state
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -187,6 +188,28 @@ def test_the_speculative_set_is_used_within_the_tolerance_only(model, offset, hi
         pf.close()
 
 
+def test_servo_lag_is_zero_where_the_plant_follows_and_wraps_the_heading(model):
+    """experiments.servo_lag: states integrated from the commands lag by 0 (to the bit); a
+    heading a full turn less 0.01 rad off lags 0.01, a joint moved 0.02 lags 0.02, each in the
+    step into that state and the step out of it (the next state follows the unmoved one)."""
+    from experiments.servo_lag import lags, summary
+
+    rng = np.random.default_rng(4)
+    u = rng.normal(0.0, 0.2, (6, 9))
+    theta = [THETA0.copy()]
+    for k in range(5):
+        theta.append(model.integrate(theta[-1], u[k], 0.1)[0])
+    theta = np.array(theta)
+    assert np.array_equal(lags(model, theta, u, 0.1), np.zeros(5))
+    theta[2, 0] += 2 * np.pi - 0.01
+    theta[4, 2] += 0.02
+    got = lags(model, theta, u, 0.1)
+    np.testing.assert_allclose(got, [0.0, 0.01, 0.01, 0.02, 0.02], atol=1e-9)
+    s = summary(got, tolerances=(5e-3, 0.015, 0.03))
+    assert s["outside"] == {"0.005": pytest.approx(0.8), "0.015": pytest.approx(0.4), "0.03": 0.0}
+    assert s["max"] == pytest.approx(0.02) and s["median"] == pytest.approx(0.01)
+
+
 def test_exact_prefetch_misses_on_the_smallest_difference(model):
     planner = Planner(PlannerConfig(method="PO-HU", H=H), model=model, generator=Gate(), seed=7)
     planner.generator.open.set()
@@ -211,7 +234,7 @@ def resolved(*flags):
 
 def test_darc_up_derives_the_candidate_budget_in_realtime_only_and_schedules_the_control_path():
     rt = resolved("--clock", "realtime", "--rate", "100", "--rt-priority", "40", "--cpus", "0")
-    assert rt["planner"]["candidate_wait"] == pytest.approx(0.0025) and rt["planner"]["speculate_tol"] == 5e-3
+    assert rt["planner"]["candidate_wait"] == pytest.approx(0.0025) and rt["planner"]["speculate_tol"] == SPECULATE_TOL
     for s in ("simulator", "planner", "sampler", "predictor"):
         assert rt[s]["rt_priority"] == 40 and rt[s]["cpus"] == [0], s
     rt0 = resolved("--clock", "realtime")
