@@ -26,7 +26,7 @@ import time
 
 import numpy as np
 
-from services.planner.core import Planner, PlannerConfig, wrapped_delta
+from services.planner.core import Planner, PlannerConfig
 
 SPEC_KEYS = ("scenario", "predictor", "method", "H", "q", "eta", "seed", "steps", "generator", "drift", "variant")
 
@@ -90,7 +90,7 @@ class RecordingPlanner(Planner):
         res = super().plan(theta0, *args, **kw)
         self.u0.append(res.u_seq[0].copy())
         self.ubar.append(res.u_bar.copy())
-        self.dtheta.append(wrapped_delta(res.theta_bar, np.asarray(theta0, dtype=float), self.model))
+        self.dtheta.append(self.model.wrapped_delta(res.theta_bar, np.asarray(theta0, dtype=float)))
         return res
 
 

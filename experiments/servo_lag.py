@@ -25,10 +25,8 @@ TOLERANCES = (2e-3, 5e-3, 1e-2, 2e-2, 3e-2)
 def lags(model, theta: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
     """theta (T, 8) measured configurations, u (T, 9) the commands planned on them -> (T-1,)
     max-abs wrapped difference between theta(k+1) and integrate(theta(k), u(k))."""
-    from services.planner.core import wrapped_delta
-
     pred = np.array([model.integrate(theta[k], u[k], dt)[0] for k in range(len(theta) - 1)])
-    return np.max(np.abs(wrapped_delta(theta[1:], pred, model)), axis=1)
+    return np.max(np.abs(model.wrapped_delta(theta[1:], pred)), axis=1)
 
 
 def episode(scenario: str, seed: int, steps: int, plant: str = "physics", method: str = "PO-HU",

@@ -10,6 +10,8 @@ import math
 import numpy as np
 import pinocchio as pin
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from services.domain.robot import (
     NPOSE,
@@ -19,6 +21,7 @@ from services.domain.robot import (
     rpy_from_matrix,
     wrap_angle,
 )
+from services.domain.scenario import THETA_GIVEN
 
 # Table 1 of the paper, 'Given' configuration and its printed end-effector pose.
 TABLE1_THETA = np.array([0.0, 0.2, -0.18, -0.5, -0.68, -0.24, 0.95, 2.1])
@@ -215,3 +218,19 @@ def test_compiled_fk_jacobian_and_dls_equal_pinocchio():
     np.testing.assert_allclose(ea, eb, atol=1e-9)
     _, e8 = dls_refine(model, c, model.fk(t0), iters=8)
     assert np.max(np.abs(e8)) < 1e-9 < np.max(np.abs(ea))  # it converges, and iterations matter
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(-3.0, 3.0), min_size=8, max_size=8), st.lists(st.integers(-3, 3), min_size=8, max_size=8))
+def test_wrapped_delta_ignores_whole_turns_of_continuous_joints_only(model, d, turns):
+    """FetchModel.wrapped_delta: a continuous joint (phi, the roll joints) moved by d plus whole
+    turns differs by d; a bounded joint's difference is the plain one, turns included."""
+    theta_ref = np.array(THETA_GIVEN, dtype=float)
+    cont = model.limits.continuous
+    shift = np.array(d) + 2 * np.pi * np.array(turns) * cont
+    shift += 2 * np.pi * np.array(turns) * ~cont * 0.25  # bounded: a quarter turn per 'turn', kept as it is
+    got = model.wrapped_delta(theta_ref + shift, theta_ref)
+    np.testing.assert_allclose(got[cont], np.array(d)[cont], atol=1e-9)
+    np.testing.assert_array_equal(got[~cont], (theta_ref + shift)[~cont] - theta_ref[~cont])
+    pair = model.wrapped_delta(np.vstack([theta_ref + shift, theta_ref])[:, None, :], theta_ref[None, None, :])
+    assert pair.shape == (2, 1, 8) and np.array_equal(pair[0, 0], got) and not pair[1].any()

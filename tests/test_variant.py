@@ -14,7 +14,7 @@ from services.domain.robot import FetchModel, wrap_angle
 from services.domain.scenario import THETA_GIVEN
 from services.inprocess import EpisodeConfig, make_planner, run_episode
 from services.planner.core import (FINISH_TOL, HEADING_MIN, POSE_TOL, VARIANT_FIELDS, VARIANTS, Planner, PlannerConfig,
-                                   heading_cost, limit_barrier, transition_weight, wrapped_delta)
+                                   heading_cost, limit_barrier, transition_weight)
 from services.sampler.generators import NullSpaceGenerator
 
 from tests.test_planner import THETA0, model, window  # noqa: F401  (the shared fixture and reference window)
@@ -104,7 +104,7 @@ def test_darc_prices_the_change_the_paper_does_not(model):
     win = window(model, 8, rng)
     pp = Planner(PlannerConfig(variant="paper"), model=model).evaluate(cand, THETA0, np.zeros(2), win)
     dd = Planner(PlannerConfig(), model=model).evaluate(cand, THETA0, np.zeros(2), win)
-    delta = wrapped_delta(cand, THETA0, model)
+    delta = model.wrapped_delta(cand, THETA0)
     W = transition_weight(np.eye(9), 1.0, PlannerConfig().tau, 0.1)
     extra = np.einsum("ni,ij,nj->n", delta, W, delta) - np.sum(delta**2, axis=1)
     extra += PlannerConfig().limit_weight * limit_barrier(cand, model, PlannerConfig().limit_margin)
@@ -219,7 +219,7 @@ def test_transition_stays_within_the_limits_and_on_the_pose(model):
         err = model.fk(THETA0 + darc.config.dt * u_bar) - s0
         err[3:] = wrap_angle(err[3:])
         assert np.max(np.abs(err)) <= POSE_TOL
-        assert np.dot(u_bar, wrapped_delta(tb, THETA0, model)) > 0  # it moves toward the target
+        assert np.dot(u_bar, model.wrapped_delta(tb, THETA0)) > 0  # it moves toward the target
         paper_over += int(np.any(np.abs(paper.transition(THETA0, tb)) > u_max))
     assert paper_over > 0
 
@@ -236,7 +236,7 @@ def test_transition_reaches_the_target_in_the_null_space(model):
         err = model.fk(th) - s0
         err[3:] = wrap_angle(err[3:])
         assert np.max(np.abs(err)) <= POSE_TOL * 10  # each step within POSE_TOL of the last pose
-    assert np.max(np.abs(wrapped_delta(tb, th, model))) <= FINISH_TOL
+    assert np.max(np.abs(model.wrapped_delta(tb, th))) <= FINISH_TOL
 
 
 def test_command_within_the_velocity_limits_when_tracking_and_transition_add_up(model):

@@ -33,10 +33,7 @@ def pose_errors(model: FetchModel, theta: np.ndarray, s: np.ndarray) -> np.ndarr
 
 def joint_delta(model: FetchModel, theta: np.ndarray, theta0: np.ndarray) -> np.ndarray:
     """(N, 8) ``theta - theta0`` (rad), continuous joints wrapped."""
-    d = np.atleast_2d(theta) - theta0
-    c = model.limits.continuous
-    d[:, c] = wrap_angle(d[:, c])
-    return d
+    return model.wrapped_delta(np.atleast_2d(theta), theta0)
 
 
 def diversity(model: FetchModel, theta: np.ndarray) -> float | None:
@@ -44,10 +41,7 @@ def diversity(model: FetchModel, theta: np.ndarray) -> float | None:
     n = len(theta)
     if n < 2:
         return None
-    d = theta[:, None, :] - theta[None, :, :]
-    c = model.limits.continuous
-    d[..., c] = wrap_angle(d[..., c])
-    dist = np.linalg.norm(d, axis=2)
+    dist = np.linalg.norm(model.wrapped_delta(theta[:, None, :], theta[None, :, :]), axis=2)
     return float(dist[np.triu_indices(n, 1)].mean())
 
 

@@ -303,6 +303,15 @@ class FetchModel:
         th[..., b] = np.clip(th[..., b], self._lo_b, self._hi_b)
         return th
 
+    def wrapped_delta(self, theta: np.ndarray, theta_ref: np.ndarray) -> np.ndarray:
+        """``theta - theta_ref`` with phi and the continuous joints wrapped to (-pi, pi]; shapes
+        (..., 8) that broadcast, e.g. (N, 8) and (8,). The one definition of a joint-space
+        difference: the planner's pose changes, the simulator's pose cost, the reports."""
+        delta = np.array(theta, dtype=float) - theta_ref
+        cont = self.limits.continuous
+        delta[..., cont] = wrap_angle(delta[..., cont])
+        return delta
+
     def saturate(self, u: np.ndarray) -> np.ndarray:
         """u (9,) (or (..., 9)) clipped element-wise to +-``u_max``: the velocity the plant applies."""
         return np.clip(u, self._neg_u_max, self.limits.u_max)

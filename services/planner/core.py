@@ -298,21 +298,12 @@ def terminal_cost(theta_bar: np.ndarray, theta0: np.ndarray, model: FetchModel, 
     wrapped for phi and the continuous joints.
     """
     lim = model.limits
-    delta = theta_bar - theta0
-    delta[:, lim.continuous] = wrap_angle(delta[:, lim.continuous])
+    delta = model.wrapped_delta(theta_bar, theta0)
     x = theta_bar.copy()
     x[:, lim.continuous] = wrap_angle(x[:, lim.continuous])
     x[:, 0] = delta[:, 0]  # heading relative to the current one
     dist = np.minimum(x - lim.lower, lim.upper - x)
     return kappa * np.sum(delta**2, axis=1) + w_theta * np.exp(-np.sum(dist**2, axis=1))
-
-
-def wrapped_delta(theta_bar: np.ndarray, theta0: np.ndarray, model: FetchModel) -> np.ndarray:
-    """``theta_bar - theta0`` with phi and the continuous joints wrapped; (N, 8) or (8,)."""
-    delta = np.array(theta_bar, dtype=float) - theta0
-    cont = model.limits.continuous
-    delta[..., cont] = wrap_angle(delta[..., cont])
-    return delta
 
 
 def transition_weight(R: np.ndarray, kappa: float, tau: float, dt: float) -> np.ndarray:
@@ -492,7 +483,7 @@ class Planner:
             return None
         extra = np.zeros(len(cand))
         if cfg.price == "executed":
-            delta = wrapped_delta(cand, theta0, self.model)
+            delta = self.model.wrapped_delta(cand, theta0)
             extra += np.einsum("ni,ij,nj->n", delta, self._W, delta)
         if cfg.limit_weight > 0:
             extra += cfg.limit_weight * limit_barrier(cand, self.model, cfg.limit_margin)
@@ -566,7 +557,7 @@ class Planner:
             return theta0, base_xy
         _, th_prev, xy_prev, u_prev = last
         dt = self.config.dt
-        owed = u_prev[1:] - wrapped_delta(theta0, th_prev, self.model) / dt
+        owed = u_prev[1:] - self.model.wrapped_delta(theta0, th_prev) / dt
         moved = float(np.array([np.cos(th_prev[0]), np.sin(th_prev[0])]) @ (base_xy - xy_prev))  # eq. (2): v along phi(k-1)
         owed_v = u_prev[0] - moved / dt
         if max(np.max(np.abs(owed)), abs(owed_v)) <= LAG_TOL:
@@ -585,7 +576,7 @@ class Planner:
         null space only.
         """
         cfg = self.config
-        delta = wrapped_delta(theta_bar, theta0, self.model)
+        delta = self.model.wrapped_delta(theta_bar, theta0)
         if not cfg.spread:
             return delta / cfg.tau
         if not np.any(delta):
@@ -596,7 +587,7 @@ class Planner:
         s0 = self.model.fk(theta0)
         for _ in range(4):
             mid, err = dls_refine(self.model, (theta0 + step)[None], s0, iters=3)
-            moved = wrapped_delta(mid[0], theta0, self.model)
+            moved = self.model.wrapped_delta(mid[0], theta0)
             if np.max(np.abs(err)) <= POSE_TOL and self.model.within_limits(mid)[0] and np.all(np.abs(moved) <= cap):
                 return moved / cfg.dt
             step = step / 2
@@ -692,7 +683,7 @@ class Planner:
         u = u_seq[0].copy()
         u[1:] += u_bar
         if stateful and cfg.carry_over:
-            left = wrapped_delta(theta_bar, theta0, self.model) - cfg.dt * u_bar
+            left = self.model.wrapped_delta(theta_bar, theta0) - cfg.dt * u_bar
             self.target = theta_bar if np.max(np.abs(left)) > FINISH_TOL else None
         if stateful:
             self.last = (self.step, measured[0].copy(), measured[1].copy(), self.model.saturate(u))

@@ -18,7 +18,7 @@ from services.domain import cost, human
 from services.domain.cost import CostWeights, pose_error, stage_cost
 from services.domain.errors import DarcValueError, check_array
 from services.domain.human import Disturbance
-from services.domain.robot import NPOSE, NTHETA, NU, FetchModel, wrap_angle
+from services.domain.robot import NPOSE, NTHETA, NU, FetchModel
 from services.domain.scenario import SCENARIOS, THETA_GIVEN, initial_ee, scenario_human
 from services.simulator.plant import KinematicPlant, Plant, RobotState
 
@@ -144,8 +144,7 @@ class Simulation:
         self.state = self.plant.apply(u)
         applied = self.model.saturate(u)
         e = pose_error(self.state.ee, self.r[t + 1])
-        dth = theta_bar - theta
-        dth[self.model.limits.continuous] = wrap_angle(dth[self.model.limits.continuous])
+        dth = self.model.wrapped_delta(theta_bar, theta)
         self.terms[t] = stage_cost(e, applied, dth, self.weights)
         self.C[t] = self.terms[t].sum()
         self.U[t], self.E[t], self.EE[t + 1], self.TH[t + 1] = applied, e, self.state.ee, self.state.theta
