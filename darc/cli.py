@@ -202,7 +202,9 @@ def add_plan_args(q: argparse.ArgumentParser) -> None:
 
 def plan_request_of(args: argparse.Namespace):
     """The request ``darc plan`` sends: the --json object (text as typed without --scenario),
-    with --scenario's reference window and H added when the request has none."""
+    with --scenario's reference window and H added when the request has none, and ``drift``
+    'add' with it (a nominal path holds none of the human's mean drift; a planner configured for
+    forecasts, drift 'mean', would otherwise take the window for one)."""
     from services.client import PlanError, scenario_reference
     from services.domain.scenario import THETA_GIVEN
 
@@ -224,6 +226,7 @@ def plan_request_of(args: argparse.Namespace):
         H = args.horizon if args.horizon is not None else req.get("H", 8)
         req["H"] = H
         req["reference"] = scenario_reference(args.scenario, args.step, H).tolist()
+        req.setdefault("drift", "add")
     return req
 
 

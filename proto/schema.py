@@ -54,6 +54,8 @@ def F(name, dtype, shape=(), unit="", required=True, doc="", choices=()):
 METHOD_NAMES = ("PO-HU", "PO-HU-1", "pPO-HU", "NPO-HU", "PO-NHU", "NPO-NHU")
 VARIANT_NAMES = ("darc", "paper")
 """The planner's variants (services/planner/core.py VARIANTS): darc, the default, and paper."""
+DRIFT_NAMES = ("add", "mean")
+"""How a reference holds the human's mean drift (PlannerConfig.drift): add, none of it; mean, all of it."""
 FORECAST_SOURCES = ("lstm", "nominal", "constant_velocity", "hold")
 
 SCHEMAS: dict[str, tuple[Field, ...]] = {
@@ -108,6 +110,9 @@ SCHEMAS: dict[str, tuple[Field, ...]] = {
         F("method", "str", required=False, choices=METHOD_NAMES),
         F("variant", "str", required=False, choices=VARIANT_NAMES,
           doc="omitted: the planner's configured variant"),
+        F("drift", "str", required=False, choices=DRIFT_NAMES,
+          doc="what the reference holds of the human's mean drift D alpha: add (none: a nominal path, the "
+              "planner adds it), mean (all of it: a forecast); omitted: the planner's configured drift"),
         F("alpha", "f64", (3,), "m/step", required=False),
         F("Sigma", "f64", (3, 3), "m^2", required=False),
         F("Q", "f64", (6, 6), required=False),

@@ -136,3 +136,35 @@ def test_a_400_digit_integer_is_range(field):
         codec.decode_json(body.encode(), "plan_request")
     assert e.value.reason == "range" and len(str(e.value)) < 300
     json.loads(body)  # valid JSON: the refusal is the contract's, not the parser's
+
+
+def test_a_request_says_what_its_reference_holds_of_the_drift(model):
+    """``drift``: a nominal window sent to a planner configured for forecasts (drift 'mean')
+    with drift 'add' is planned as by a planner configured with 'add' (alpha in the Riccati
+    recursion, none taken out of the heading's direction); without the field it is planned as
+    a forecast, which differs. A value outside add / mean is refused (range), naming both."""
+    darc = PlannerConfig(H=4, variant="darc", method="PO-HU")
+    fc_cfg = PlannerConfig(H=4, variant="darc", method="PO-HU", drift="mean")
+    walk = model.fk(THETA0) + np.arange(5)[:, None] * np.array([0.02, 0.01, 0.0, 0.0, 0.0, 0.0])
+    cand = THETA0[None] + np.array([[0.0] * 8, [0.3, 0, 0, 0, 0, 0, 0, 0], [-0.3, 0, 0, 0, 0, 0, 0, 0]])
+    req = request(model, reference=walk, candidates=cand)
+    as_nominal = plan_reply(fc_cfg, dict(req, drift="add"), None, NoWork())
+    direct = plan_reply(darc, req, None, NoWork())
+    as_forecast = plan_reply(fc_cfg, req, None, NoWork())
+    np.testing.assert_array_equal(as_nominal["J_star"], direct["J_star"])
+    np.testing.assert_array_equal(as_nominal["u"], direct["u"])
+    assert not np.allclose(as_forecast["J_star"], direct["J_star"])
+    err = refused(request(model, drift="sideways"))
+    assert err.reason == "range" and "expected 'add' or 'mean' but found 'sideways'" in str(err)
+
+
+def test_darc_plan_scenario_marks_its_nominal_window(model):
+    import argparse
+
+    from darc.cli import plan_request_of
+
+    args = argparse.Namespace(json=None, scenario="A", step=3, horizon=4)
+    req = plan_request_of(args)
+    assert req["drift"] == "add" and req["H"] == 4 and len(req["reference"]) == 5
+    own = plan_request_of(argparse.Namespace(json='{"drift": "mean"}', scenario="A", step=3, horizon=4))
+    assert own["drift"] == "mean"  # what the user typed stands

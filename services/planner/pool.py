@@ -74,15 +74,15 @@ def check_request(base: PlannerConfig, req: dict, max_horizon: int = MAX_HORIZON
 
 
 def planner_config_for(base: PlannerConfig, req: dict) -> PlannerConfig:
-    """The request's planner settings (H, method, variant, kappa, w_theta over ``base``); a
-    value the planner refuses is a ProtoError ``range`` naming it. A variant other than the
+    """The request's planner settings (H, method, variant, drift, kappa, w_theta over ``base``);
+    a value the planner refuses is a ProtoError ``range`` naming it. A variant other than the
     base's comes with its own definition (:data:`~services.planner.core.VARIANT_FIELDS` as
-    that variant sets them), not the base's overrides."""
+    that variant sets them), not the base's overrides. ``drift`` says what the request's
+    reference holds of the mean drift (a nominal path: 'add'; a forecast: 'mean')."""
     kw = {}
-    if "H" in req:
-        kw["H"] = req["H"]
-    if "method" in req:
-        kw["method"] = req["method"]
+    for k in ("H", "method", "drift"):
+        if k in req:
+            kw[k] = req[k]
     if "variant" in req and req["variant"] != base.variant:
         kw["variant"] = req["variant"]
         kw.update({f: None for f in VARIANT_FIELDS})
