@@ -691,3 +691,35 @@ def test_compiled_rollout_equals_reference(H):
     u, e = rollout_compiled(B, d, e0, w)
     np.testing.assert_allclose(u, ref.u, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(e, ref.e, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("H", [1, 4, 8])
+def test_condensed_hessian_equals_the_kronecker_form_to_the_bit(H):
+    """services.planner.constrained._condensed builds 2 kron(weight, B'QB) + 2 kron(I_H, R)
+    without np.kron: the same array, element for element."""
+    from services.planner.constrained import _condensed
+
+    rng = np.random.default_rng(H)
+    B = rng.normal(size=(6, 9))
+    Q = np.diag(rng.uniform(100.0, 2000.0, 6))
+    R = np.diag(rng.uniform(0.1, 2.0, 9)) + 0.01 * np.ones((9, 9))
+    d, e0 = rng.normal(0, 0.01, (H, 6)), rng.normal(0, 0.01, 6)
+    Hm, g = _condensed(B, d, e0, Q, R)
+    idx = np.arange(H)
+    want = 2.0 * np.kron(H - np.maximum.outer(idx, idx), B.T @ Q @ B) + 2.0 * np.kron(np.eye(H), R)
+    assert Hm.shape == want.shape == (9 * H, 9 * H) and np.array_equal(Hm, want)
+
+
+def test_the_planner_solves_its_qp_without_the_cost_it_does_not_use():
+    """with_cost=False leaves the solution as it is and the cost nan."""
+    from services.planner.constrained import solve_constrained
+    from services.domain.cost import CostWeights
+    from services.domain.human import Disturbance
+
+    rng = np.random.default_rng(3)
+    B, d, e0 = rng.normal(size=(6, 9)), rng.normal(0, 0.05, (4, 6)), rng.normal(0, 0.05, 6)
+    w = CostWeights(Q=1500.0 * np.eye(6), R=np.eye(9), kappa=0.0, w_theta=0.0)
+    u_max = np.full(9, 0.05)  # tight: the box binds
+    a = solve_constrained(B, d, e0, w, Disturbance.none(), u_max=u_max)
+    b = solve_constrained(B, d, e0, w, Disturbance.none(), u_max=u_max, with_cost=False)
+    assert a.active and np.array_equal(a.u, b.u) and np.isfinite(a.cost) and np.isnan(b.cost)

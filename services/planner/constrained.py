@@ -256,7 +256,11 @@ def _condensed(B: np.ndarray, d: np.ndarray, e0: np.ndarray, Q: np.ndarray, R: n
         BQB = B.T @ Q @ B
         idx = np.arange(H)
         weight = H - np.maximum.outer(idx, idx)  # number of k > max(i, j)
-        Hm = 2.0 * np.kron(weight, BQB) + 2.0 * np.kron(np.eye(H), R)
+        # 2 kron(weight, BQB) + 2 kron(I_H, R): the same products and sums without np.kron's
+        # general machinery (equal to the bit, tests/test_riccati.py)
+        Hm = 2.0 * (weight[:, None, :, None] * BQB[None, :, None, :]).reshape(H * NU, H * NU)
+        for j in range(H):
+            Hm[j * NU:(j + 1) * NU, j * NU:(j + 1) * NU] += 2.0 * R
         tail = np.cumsum(c[::-1], axis=0)[::-1]  # tail[j] = sum_{k >= j} c(k)
         g = 2.0 * (tail[1:] @ Q @ B).reshape(-1)  # g_j = 2 B'Q sum_{k > j} c(k)
         return Hm, g
@@ -356,6 +360,7 @@ def solve_constrained(
     dt: float = 0.1,
     solver: str = "daqp",
     u_offset: np.ndarray | None = None,
+    with_cost: bool = True,
 ) -> ConstrainedSolution:
     """Minimise the open-loop expected cost of problem (5) for one candidate under limits.
 
@@ -389,6 +394,8 @@ def solve_constrained(
         Known velocity added to every input (the pose transition): the box bounds
         ``u + u_offset`` and the joint path integrates ``u + u_offset``; ``u`` is what is solved
         for (the tracking part). None: zero.
+    with_cost : bool
+        Compute ``cost`` (False: ``cost`` is nan; the planner's control path uses ``u`` alone).
 
     Returns
     -------
@@ -464,5 +471,5 @@ def solve_constrained(
     if A.shape[0]:
         Ax = A @ x
         active |= bool(np.any(Ax - lba <= ACTIVE_TOL) or np.any(uba - Ax <= ACTIVE_TOL))
-    cost = open_loop_cost(B, d, e0, u, weights, dist, cH) if np.all(np.isfinite(u)) else float("nan")
+    cost = open_loop_cost(B, d, e0, u, weights, dist, cH) if with_cost and np.all(np.isfinite(u)) else float("nan")
     return ConstrainedSolution(u=u, cost=cost, active=active, status=status)

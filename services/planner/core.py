@@ -649,7 +649,7 @@ class Planner:
             u_max = self.model.limits.u_max * (1.0 - 1e-9)  # an active bound plus u_bar stays within the limit
             csol = solve_constrained(B, d, e0, self.weights, self.dist, float(ev.cH[idx]), u_max=u_max,
                                      theta_bar=self.model.clip_theta(theta0), limits=self.model.limits, dt=cfg.dt,
-                                     u_offset=off)
+                                     u_offset=off, with_cost=False)
             if csol.status == "optimal":
                 u_seq = csol.u
         return u_seq
