@@ -23,39 +23,31 @@ TOLERANCES = (2e-3, 5e-3, 1e-2, 2e-2, 3e-2)
 
 
 def lags(model, theta: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
-    """theta (T, 8) measured configurations, u (T, 9) the commands planned on them -> (T-1,)
-    max-abs wrapped difference between theta(k+1) and integrate(theta(k), u(k))."""
-    pred = np.array([model.integrate(theta[k], u[k], dt)[0] for k in range(len(theta) - 1)])
+    """theta (T+1, 8) the configurations of an episode, u (T, 9) its commands -> (T,) max-abs
+    wrapped difference between theta(k+1) and integrate(theta(k), u(k))."""
+    pred = np.array([model.integrate(theta[k], u[k], dt)[0] for k in range(len(u))])
     return np.max(np.abs(model.wrapped_delta(theta[1:], pred)), axis=1)
 
 
 def episode(scenario: str, seed: int, steps: int, plant: str = "physics", method: str = "PO-HU",
             variant: str = "darc", eta: float = 0.3) -> np.ndarray:
-    """The lags (steps-1,) of one in-process episode (:func:`lags`)."""
+    """The lags (steps,) of one in-process episode (:func:`lags` of its configurations and its
+    applied commands: integrate saturates a command as the plant does, so applied or planned
+    give the same prediction)."""
     from services.domain.robot import FetchModel
-    from services.inprocess import EpisodeConfig, make_planner, run_episode
+    from services.inprocess import EpisodeConfig, run_episode
     from services.planner.core import PlannerConfig
     from services.simulator.plant import make_plant
 
     model = FetchModel()
     pc = PlannerConfig(method=method, eta=eta, variant=variant)
-    planner = make_planner(pc, model, seed)
-    seen: list[tuple[np.ndarray, np.ndarray]] = []
-    plan = planner.plan
-
-    def recording(theta0, *args, **kw):
-        res = plan(theta0, *args, **kw)
-        seen.append((np.array(theta0, dtype=float), np.array(res.u, dtype=float)))
-        return res
-
-    planner.plan = recording
     sim_plant = make_plant(plant, model, pc.dt, **({"seed": seed} if plant == "physics" else {}))
     try:
-        run_episode(EpisodeConfig(scenario=scenario, steps=steps, seed=seed, planner=pc), model, sim_plant, planner=planner)
+        res = run_episode(EpisodeConfig(scenario=scenario, steps=steps, seed=seed, planner=pc), model, sim_plant)
     finally:
         if hasattr(sim_plant, "close"):
             sim_plant.close()
-    return lags(model, np.array([t for t, _ in seen]), np.array([v for _, v in seen]), pc.dt)
+    return lags(model, res.theta, res.u, pc.dt)
 
 
 def summary(lag: np.ndarray, tolerances=TOLERANCES) -> dict:

@@ -195,7 +195,7 @@ def test_servo_lag_is_zero_where_the_plant_follows_and_wraps_the_heading(model):
     from experiments.servo_lag import lags, summary
 
     rng = np.random.default_rng(4)
-    u = rng.normal(0.0, 0.2, (6, 9))
+    u = rng.normal(0.0, 0.2, (5, 9))
     theta = [THETA0.copy()]
     for k in range(5):
         theta.append(model.integrate(theta[-1], u[k], 0.1)[0])
