@@ -234,3 +234,42 @@ def test_wrapped_delta_ignores_whole_turns_of_continuous_joints_only(model, d, t
     np.testing.assert_array_equal(got[~cont], (theta_ref + shift)[~cont] - theta_ref[~cont])
     pair = model.wrapped_delta(np.vstack([theta_ref + shift, theta_ref])[:, None, :], theta_ref[None, None, :])
     assert pair.shape == (2, 1, 8) and np.array_equal(pair[0, 0], got) and not pair[1].any()
+
+
+def _wrap_numpy(a: np.ndarray) -> np.ndarray:
+    """wrap_angle's numpy statements (the reference of its compiled path)."""
+    with np.errstate(invalid="ignore"):
+        w = np.mod(a + math.pi, 2.0 * math.pi)
+    w -= math.pi
+    w[w == -math.pi] = math.pi
+    return w
+
+
+_ANGLE = st.one_of(st.floats(allow_nan=True, allow_infinity=True),
+                   st.sampled_from([math.pi, -math.pi, 3 * math.pi, -3 * math.pi, 0.0, -0.0, 2 * math.pi,
+                                    math.nextafter(math.pi, 0.0), math.nextafter(-math.pi, 0.0)]))
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(_ANGLE, min_size=1, max_size=24), st.sampled_from([(-1,), (2, -1), (-1, 2)]))
+def test_compiled_wrap_equals_numpy_bit_for_bit(values, shape):
+    """wrap_angle's compiled path for float64 arrays (issue 17) gives numpy's bits, NaN
+    payloads, signed zeros and the -pi -> pi fix-up included; any shape, strided views too."""
+    a = np.array(values, dtype=float)
+    a = a.reshape(shape) if a.size % 2 == 0 or len(shape) == 1 else a
+    want = _wrap_numpy(a.copy())
+    got = wrap_angle(a)
+    assert got.shape == a.shape and np.array_equal(got.view(np.int64), want.view(np.int64))
+    if a.ndim == 2:
+        assert np.array_equal(wrap_angle(a.T).view(np.int64), _wrap_numpy(a.T.copy()).view(np.int64))
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.floats(-50.0, 50.0), min_size=16, max_size=16))
+def test_wrapped_delta_fast_path_equals_the_general_one(model, v):
+    """wrapped_delta of two (8,) float64 vectors (the compiled path) equals the broadcasting one
+    (a (1, 8) row) bit for bit."""
+    theta, ref = np.array(v[:8]), np.array(v[8:])
+    fast = model.wrapped_delta(theta, ref)
+    general = model.wrapped_delta(theta[None], ref)[0]
+    assert np.array_equal(fast.view(np.int64), general.view(np.int64))

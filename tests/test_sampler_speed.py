@@ -8,6 +8,7 @@ exactly (np.array_equal, not allclose) what the per-row numpy / Pinocchio code g
 from __future__ import annotations
 
 import numpy as np
+import pinocchio as pin
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -16,7 +17,7 @@ from services.domain.candidates import CandidateSet, dls_refine
 from services.domain.fastfk import FastFK
 from services.domain.robot import NTHETA, FetchModel, wrap_angle
 from services.domain.scenario import THETA_GIVEN
-from services.sampler.collision import SelfCollision, ThetaToQ
+from services.sampler.collision import BROAD_MARGIN, SelfCollision, ThetaToQ
 from services.sampler.sampler import CVAESampler, filter_reference
 
 GIVEN = np.array(THETA_GIVEN, dtype=float)
@@ -61,6 +62,27 @@ def test_batched_collision_equals_the_per_row_loop(fm, coll):
     for n in (0, 1, 3, 20):
         assert np.array_equal(coll.colliding(th[:n]), coll.colliding_reference(th[:n]))
     assert coll.colliding(th[0]).shape == (1,)
+
+
+def _min_distance(coll, theta: np.ndarray) -> float:
+    """Coal's smallest distance over the checked pairs of one configuration (< 0: penetration)."""
+    q = coll.fm.theta_to_q(theta[None])[0]
+    pin.computeDistances(coll.model, coll.data, coll.geom, coll.gdata, q)
+    return min(r.min_distance for r in coll.gdata.distanceResults)
+
+
+def test_broad_phase_proves_only_configurations_that_are_apart(fm, coll):
+    """A row the broad phase proves free has every checked pair apart by coal's distance; rows of
+    both kinds occur, so 'proven' is neither always nor never; near the Given configuration
+    (where the CVAE draws) every row is proven."""
+    rng = np.random.default_rng(3)
+    th = np.vstack([_configs(fm, rng, 1500), GIVEN + 0.5 * (fm.random_theta(rng, 500) - GIVEN)])
+    proven = coll.proven_free(th)
+    assert 0.2 < proven.mean() < 0.98
+    d = np.array([_min_distance(coll, t) for t in th])
+    assert np.all(d[proven] > BROAD_MARGIN - 1e-9)
+    assert np.any(d[~proven] < 0.0)  # the rest holds real collisions, which go to coal
+    assert coll.proven_free(GIVEN + 0.05 * rng.standard_normal((200, NTHETA))).all()
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])

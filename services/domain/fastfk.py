@@ -22,7 +22,19 @@ _AXES = {"RX": 0, "RUBX": 0, "RY": 1, "RUBY": 1, "RZ": 2, "RUBZ": 2}
 def chain(model: FetchModel) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(R (8, 3, 3), p (8, 3), axis (8,), R_ee (3, 3), p_ee (3,)) of the reduced model's chain."""
     m = model.model
+    Rs, ps, ax = joint_chain(m)
+    fr = m.frames[model.ee_frame]
+    if fr.parentJoint != m.njoints - 1:
+        raise RuntimeError("fastfk: expected the end-effector frame on the last joint")
+    return Rs, ps, ax, np.array(fr.placement.rotation), np.array(fr.placement.translation)
+
+
+def joint_chain(m) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(R (8, 3, 3), p (8, 3), axis (8,)): the joint placements and rotation axes of a Pinocchio
+    model ``m`` that is a serial chain of 8 revolute joints (the reduced Fetch model)."""
     Rs, ps, ax = np.empty((NTHETA, 3, 3)), np.empty((NTHETA, 3)), np.empty(NTHETA, dtype=np.int64)
+    if m.njoints != NTHETA + 1:
+        raise RuntimeError(f"fastfk: expected {NTHETA} joints but found {m.njoints - 1}")
     for i, j in enumerate(range(1, m.njoints)):
         if m.parents[j] != j - 1:
             raise RuntimeError("fastfk: expected a serial chain")
@@ -31,10 +43,7 @@ def chain(model: FetchModel) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.nda
             raise RuntimeError(f"fastfk: unsupported joint type {name}")
         M = m.jointPlacements[j]
         Rs[i], ps[i], ax[i] = M.rotation, M.translation, _AXES[name]
-    fr = m.frames[model.ee_frame]
-    if fr.parentJoint != m.njoints - 1:
-        raise RuntimeError("fastfk: expected the end-effector frame on the last joint")
-    return Rs, ps, ax, np.array(fr.placement.rotation), np.array(fr.placement.translation)
+    return Rs, ps, ax
 
 
 @njit(cache=True, nogil=True)

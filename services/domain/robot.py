@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
+from numba import njit
 
 from services.domain.errors import check_array
 
@@ -51,14 +52,45 @@ THETA_NAMES = ("phi",) + ARM_JOINTS
 #: paper's printed end-effector position; see ``darc model info``.
 DEFAULT_TORSO = 0.0
 
+_PI = math.pi
+_TWO_PI = 2.0 * math.pi
+
 
 def default_urdf() -> Path:
     """Path of the shipped URDF."""
     return Path(str(resources.files("services.domain") / "urdf" / "fetch.urdf"))
 
 
+@njit(cache=True, nogil=True)
+def _wrap_flat(a, out):  # pragma: no cover - compiled
+    """wrap_angle of a (n,) float64 into out (n,): the same two operations per element as the
+    numpy path (numba's float % is Python's, i.e. numpy's remainder; equal bit for bit, tested)."""
+    for i in range(a.shape[0]):
+        w = (a[i] + _PI) % _TWO_PI - _PI
+        out[i] = _PI if w == -_PI else w
+
+
+@njit(cache=True, nogil=True)
+def _wrapped_delta_1d(theta, ref, cont, out):  # pragma: no cover - compiled
+    """FetchModel.wrapped_delta of theta (8,) and ref (8,) float64 into out (8,)."""
+    for i in range(theta.shape[0]):
+        d = theta[i] - ref[i]
+        if cont[i]:
+            d = (d + _PI) % _TWO_PI - _PI
+            if d == -_PI:
+                d = _PI
+        out[i] = d
+
+
 def wrap_angle(a):
-    """Wrap angles to (-pi, pi]. Works on scalars and arrays."""
+    """Wrap angles to (-pi, pi]. Works on scalars and arrays.
+
+    A float64 array (the planner's and simulator's per-step calls) goes through one compiled
+    loop instead of numpy's four calls, with the same arithmetic (issue 17)."""
+    if type(a) is np.ndarray and a.dtype == np.float64 and a.ndim >= 1:
+        out = np.empty(a.shape)
+        _wrap_flat(a.reshape(-1), out.reshape(-1))
+        return out
     a = np.asarray(a, dtype=float)
     w = np.mod(a + math.pi, 2.0 * math.pi)
     w -= math.pi
@@ -307,8 +339,13 @@ class FetchModel:
         """``theta - theta_ref`` with phi and the continuous joints wrapped to (-pi, pi]; shapes
         (..., 8) that broadcast, e.g. (N, 8) and (8,). The one definition of a joint-space
         difference: the planner's pose changes, the simulator's pose cost, the reports."""
-        delta = np.array(theta, dtype=float) - theta_ref
         cont = self.limits.continuous
+        if (type(theta) is np.ndarray and type(theta_ref) is np.ndarray and theta.shape == theta_ref.shape == (NTHETA,)
+                and theta.dtype == theta_ref.dtype == np.float64):
+            out = np.empty(NTHETA)
+            _wrapped_delta_1d(theta, theta_ref, cont, out)
+            return out
+        delta = np.array(theta, dtype=float) - theta_ref
         delta[..., cont] = wrap_angle(delta[..., cont])
         return delta
 
