@@ -5,6 +5,7 @@ Errors subclass built-ins (``ValueError``) so callers can catch them generically
 
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 import numpy as np
@@ -40,10 +41,19 @@ def check_array(
         exp = tuple(shape)
         pretty = "(" + ", ".join("N" if e is None else str(e) for e in exp) + (",)" if len(exp) == 1 else ")")
         raise DarcValueError(f"{name}: expected shape {pretty} but found {arr.shape}")
-    if finite and not np.isfinite(arr).all():  # the method, not np.all: no dispatch on a hot path
+    if finite and not _all_finite(arr):
         idx = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
         raise DarcValueError(f"{name}: expected finite values but found {arr[idx]} at index {idx}")
     return arr
+
+
+def _all_finite(arr: np.ndarray) -> bool:
+    """Whether every entry of a float64 array is finite. On a hot path (every step checks its
+    inputs): the sum of squares is finite exactly when every entry is, unless it overflows, which
+    falls back to the element-wise test (0.36 against 1.3 us on a (9,) vector). Entries beyond
+    1e154 overflow it, with numpy's RuntimeWarning, and take the fallback."""
+    v = arr.reshape(-1)
+    return math.isfinite(v.dot(v)) or bool(np.isfinite(v).all())
 
 
 def check_spd(name: str, M: np.ndarray, semi: bool = False, tol: float = 1e-12) -> np.ndarray:

@@ -54,6 +54,9 @@ DEFAULT_TORSO = 0.0
 
 _PI = math.pi
 _TWO_PI = 2.0 * math.pi
+_clip = getattr(getattr(np, "_core", None), "umath", np).clip
+"""The ufunc np.clip calls, without its Python wrappers (2.3 -> 0.4 us on a (9,) vector; the
+same ufunc, so the same bits)."""
 
 
 def default_urdf() -> Path:
@@ -332,7 +335,7 @@ class FetchModel:
     def _clip_bounded(self, th: np.ndarray) -> np.ndarray:
         """:meth:`clip_theta` in place on ``th`` (float64, ..., 8), which it returns."""
         b = self._bounded
-        th[..., b] = np.clip(th[..., b], self._lo_b, self._hi_b)
+        th[..., b] = _clip(th[..., b], self._lo_b, self._hi_b)
         return th
 
     def wrapped_delta(self, theta: np.ndarray, theta_ref: np.ndarray) -> np.ndarray:
@@ -351,7 +354,7 @@ class FetchModel:
 
     def saturate(self, u: np.ndarray) -> np.ndarray:
         """u (9,) (or (..., 9)) clipped element-wise to +-``u_max``: the velocity the plant applies."""
-        return np.clip(u, self._neg_u_max, self.limits.u_max)
+        return _clip(u, self._neg_u_max, self.limits.u_max)
 
     def integrate(self, theta: np.ndarray, u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """One step of the joint part of eq. (2) under the robot's limits.
@@ -372,9 +375,7 @@ class FetchModel:
         """Boolean (N,) : bounded joints within their limits (continuous joints always pass)."""
         th = np.atleast_2d(theta)
         b = ~self.limits.continuous
-        return np.all(
-            (th[:, b] >= self.limits.lower[b] - tol) & (th[:, b] <= self.limits.upper[b] + tol), axis=1
-        )
+        return ((th[:, b] >= self.limits.lower[b] - tol) & (th[:, b] <= self.limits.upper[b] + tol)).all(axis=1)
 
     def random_theta(self, rng: np.random.Generator, n: int, margin: float = 0.0) -> np.ndarray:
         """Uniform random configurations within limits (phi in [-pi, pi]); (n, 8)."""

@@ -467,9 +467,9 @@ def solve_constrained(
     active = False
     if umax is not None:
         fin = np.isfinite(ubx)
-        active |= bool(np.any(x[fin] >= ubx[fin] - ACTIVE_TOL) or np.any(x[fin] <= lbx[fin] + ACTIVE_TOL))
+        active |= bool((x[fin] >= ubx[fin] - ACTIVE_TOL).any() or (x[fin] <= lbx[fin] + ACTIVE_TOL).any())
     if A.shape[0]:
         Ax = A @ x
-        active |= bool(np.any(Ax - lba <= ACTIVE_TOL) or np.any(uba - Ax <= ACTIVE_TOL))
+        active |= bool((Ax - lba <= ACTIVE_TOL).any() or (uba - Ax <= ACTIVE_TOL).any())
     cost = open_loop_cost(B, d, e0, u, weights, dist, cH) if with_cost and np.all(np.isfinite(u)) else float("nan")
     return ConstrainedSolution(u=u, cost=cost, active=active, status=status)

@@ -514,7 +514,7 @@ class Planner:
         if self.target is None:
             return None
         th, err = dls_refine(self.model, self.target[None], self.model.fk(theta0), iters=3)
-        if np.max(np.abs(err)) > POSE_TOL or not self.model.within_limits(th)[0]:
+        if np.abs(err).max() > POSE_TOL or not self.model.within_limits(th)[0]:
             self.target = None
             return None
         return th[0]
@@ -560,7 +560,7 @@ class Planner:
         owed = u_prev[1:] - self.model.wrapped_delta(theta0, th_prev) / dt
         moved = float(np.array([np.cos(th_prev[0]), np.sin(th_prev[0])]) @ (base_xy - xy_prev))  # eq. (2): v along phi(k-1)
         owed_v = u_prev[0] - moved / dt
-        if max(np.max(np.abs(owed)), abs(owed_v)) <= LAG_TOL:
+        if max(np.abs(owed).max(), abs(owed_v)) <= LAG_TOL:
             return theta0, base_xy
         head = np.array([np.cos(theta0[0]), np.sin(theta0[0])])
         return self.model.clip_theta(theta0 + g * dt * owed), base_xy + g * dt * owed_v * head
@@ -579,16 +579,16 @@ class Planner:
         delta = self.model.wrapped_delta(theta_bar, theta0)
         if not cfg.spread:
             return delta / cfg.tau
-        if not np.any(delta):
+        if not delta.any():
             return delta
-        step = delta if np.max(np.abs(delta)) <= FINISH_TOL else delta * min(1.0, cfg.dt / cfg.tau)
+        step = delta if np.abs(delta).max() <= FINISH_TOL else delta * min(1.0, cfg.dt / cfg.tau)
         cap = cfg.transition_speed * self.model.limits.u_max[1:] * cfg.dt
-        step = step / max(1.0, float(np.max(np.abs(step) / (0.9 * cap))))  # headroom for the refinement
+        step = step / max(1.0, float((np.abs(step) / (0.9 * cap)).max()))  # headroom for the refinement
         s0 = self.model.fk(theta0)
         for _ in range(4):
             mid, err = dls_refine(self.model, (theta0 + step)[None], s0, iters=3)
             moved = self.model.wrapped_delta(mid[0], theta0)
-            if np.max(np.abs(err)) <= POSE_TOL and self.model.within_limits(mid)[0] and np.all(np.abs(moved) <= cap):
+            if np.abs(err).max() <= POSE_TOL and self.model.within_limits(mid)[0] and (np.abs(moved) <= cap).all():
                 return moved / cfg.dt
             step = step / 2
         return np.zeros(NTHETA)
@@ -615,11 +615,11 @@ class Planner:
         """Whether inputs u_total (H, 9) keep within the velocity limits and take no bounded joint
         past its limits (the QP's constraints)."""
         lim = self.model.limits
-        if np.any(np.abs(u_total) > lim.u_max):
+        if (np.abs(u_total) > lim.u_max).any():
             return False
         b = ~lim.continuous
         path = theta0[b] + self.config.dt * np.cumsum(u_total[:, 1:][:, b], axis=0)
-        return bool(np.all(path >= lim.lower[b]) and np.all(path <= lim.upper[b]))
+        return bool((path >= lim.lower[b]).all() and (path <= lim.upper[b]).all())
 
     def tracking(self, theta0: np.ndarray, ev: "Evaluation", u_bar: np.ndarray) -> np.ndarray:
         """u*(0:H-1) (H, 9), the tracking part for the chosen candidate ``ev.index``.
@@ -684,14 +684,14 @@ class Planner:
         u[1:] += u_bar
         if stateful and cfg.carry_over:
             left = self.model.wrapped_delta(theta_bar, theta0) - cfg.dt * u_bar
-            self.target = theta_bar if np.max(np.abs(left)) > FINISH_TOL else None
+            self.target = theta_bar if np.abs(left).max() > FINISH_TOL else None
         if stateful:
             self.last = (self.step, measured[0].copy(), measured[1].copy(), self.model.saturate(u))
         t3 = time.perf_counter()
         self.step += 1
         return PlanResult(
             u=u, u_seq=u_seq, theta_bar=theta_bar, u_bar=u_bar, candidates=cand, J_star=ev.J_star,
-            index=ev.index, exceeds_limits=bool(np.any(np.abs(u) > self.model.limits.u_max)),
+            index=ev.index, exceeds_limits=bool((np.abs(u) > self.model.limits.u_max).any()),
             pose_optimised=do_po, note=note, fallback=fallback,
             timings={"candidates": t1 - t0, "evaluate": t2 - t1, "control": t3 - t2, "total": t3 - t0},
         )

@@ -78,7 +78,7 @@ class KinematicPlant:
     def apply(self, u: np.ndarray) -> RobotState:
         u = check_array("u", u, (NU,))
         th, uc = self.model.integrate(self.theta, u, self.dt)
-        self._saturated = bool(np.any(uc != u))
+        self._saturated = bool((uc != u).any())
         self.saturations += int(self._saturated)
         x, y, phi = self._base
         self._base = np.array([x + self.dt * uc[0] * np.cos(phi), y + self.dt * uc[0] * np.sin(phi), th[0]])
