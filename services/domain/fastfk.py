@@ -108,11 +108,19 @@ def _fk_jac_one(th, Rs, ps, ax, Ree, pee, s, J):  # pragma: no cover - compiled
     """s (6,) and the Euler-rate Jacobian J (6, 8) of one configuration (geometric Jacobian
     of the serial chain, then E(rpy)^-1 on the angular rows)."""
     nj = Rs.shape[0]
-    R = np.eye(3)
-    p = np.zeros(3)
-    axes = np.empty((nj, 3))
-    orig = np.empty((nj, 3))
-    T = np.empty((3, 3))
+    _fk_jac_into(th, Rs, ps, ax, Ree, pee, s, J, np.empty((3, 3)), np.empty(3), np.empty((nj, 3)),
+                 np.empty((nj, 3)), np.empty((3, 3)), np.empty(3))
+
+
+@njit(cache=True, nogil=True)
+def _fk_jac_into(th, Rs, ps, ax, Ree, pee, s, J, R, p, axes, orig, T, pe):  # pragma: no cover - compiled
+    """:func:`_fk_jac_one` on work arrays the caller owns: R (3, 3), p (3,), axes (8, 3),
+    orig (8, 3), T (3, 3), pe (3,) (a loop of calls allocates nothing)."""
+    nj = Rs.shape[0]
+    for i in range(3):
+        p[i] = 0.0
+        for j in range(3):
+            R[i, j] = 1.0 if i == j else 0.0
     for k in range(nj):
         for i in range(3):
             p[i] += R[i, 0] * ps[k, 0] + R[i, 1] * ps[k, 1] + R[i, 2] * ps[k, 2]
@@ -130,7 +138,6 @@ def _fk_jac_one(th, Rs, ps, ax, Ree, pee, s, J):  # pragma: no cover - compiled
             R[i, a] = T[i, a]
             R[i, b] = c * tb + sn * td
             R[i, d] = -sn * tb + c * td
-    pe = np.empty(3)
     for i in range(3):
         pe[i] = p[i] + R[i, 0] * pee[0] + R[i, 1] * pee[1] + R[i, 2] * pee[2]
     for i in range(3):
@@ -166,9 +173,10 @@ def _dls(theta, target, iters, lam2, Rs, ps, ax, Ree, pee, err_out):  # pragma: 
     J = np.empty((6, nj))
     A = np.empty((6, 7))
     e = np.empty(6)
+    R, p, axes, orig, T, pe = np.empty((3, 3)), np.empty(3), np.empty((nj, 3)), np.empty((nj, 3)), np.empty((3, 3)), np.empty(3)
     for n in range(N):
         for it in range(iters + 1):
-            _fk_jac_one(theta[n], Rs, ps, ax, Ree, pee, s, J)
+            _fk_jac_into(theta[n], Rs, ps, ax, Ree, pee, s, J, R, p, axes, orig, T, pe)
             for i in range(6):
                 e[i] = target[i] - s[i]
             for i in range(3, 6):

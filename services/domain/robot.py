@@ -65,12 +65,18 @@ def default_urdf() -> Path:
 
 
 @njit(cache=True, nogil=True)
+def _wrap1(a):  # pragma: no cover - compiled
+    """wrap_angle of one float64: the same two operations as the numpy path (numba's float % is
+    Python's, i.e. numpy's remainder; equal bit for bit, tested)."""
+    w = (a + _PI) % _TWO_PI - _PI
+    return _PI if w == -_PI else w
+
+
+@njit(cache=True, nogil=True)
 def _wrap_flat(a, out):  # pragma: no cover - compiled
-    """wrap_angle of a (n,) float64 into out (n,): the same two operations per element as the
-    numpy path (numba's float % is Python's, i.e. numpy's remainder; equal bit for bit, tested)."""
+    """wrap_angle of a (n,) float64 into out (n,)."""
     for i in range(a.shape[0]):
-        w = (a[i] + _PI) % _TWO_PI - _PI
-        out[i] = _PI if w == -_PI else w
+        out[i] = _wrap1(a[i])
 
 
 @njit(cache=True, nogil=True)
@@ -78,11 +84,7 @@ def _wrapped_delta_1d(theta, ref, cont, out):  # pragma: no cover - compiled
     """FetchModel.wrapped_delta of theta (8,) and ref (8,) float64 into out (8,)."""
     for i in range(theta.shape[0]):
         d = theta[i] - ref[i]
-        if cont[i]:
-            d = (d + _PI) % _TWO_PI - _PI
-            if d == -_PI:
-                d = _PI
-        out[i] = d
+        out[i] = _wrap1(d) if cont[i] else d
 
 
 def wrap_angle(a):

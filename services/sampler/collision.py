@@ -185,7 +185,7 @@ class SelfCollision:
         if len(th) == 0:
             return np.zeros(0, dtype=bool)
         out = np.zeros(len(th), dtype=bool)
-        rest = np.flatnonzero(~self.proven_free(th))
+        rest = np.flatnonzero(~self._proven_free(np.ascontiguousarray(th)))
         if len(rest):
             q = self.theta_to_q(th[rest])
             out[rest] = np.asarray(pin.computeCollisionsInParallel(1, self._pool, q.T, True, False), dtype=bool)
@@ -194,7 +194,10 @@ class SelfCollision:
     def proven_free(self, theta: np.ndarray) -> np.ndarray:
         """(N, 8) -> (N,) bool: rows the broad phase proves free (every pair's enclosing boxes
         apart by more than :data:`BROAD_MARGIN`); False means 'ask coal', not 'colliding'."""
-        th = np.ascontiguousarray(np.atleast_2d(theta), dtype=np.float64)
+        return self._proven_free(np.ascontiguousarray(np.atleast_2d(theta), dtype=np.float64))
+
+    def _proven_free(self, th: np.ndarray) -> np.ndarray:
+        """:meth:`proven_free` of th (N, 8), float64 and C-contiguous already."""
         out = np.empty(len(th), dtype=np.bool_)
         _proven_free(th, *self._broad, BROAD_MARGIN, out)
         return out
