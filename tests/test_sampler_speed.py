@@ -85,6 +85,17 @@ def test_broad_phase_proves_only_configurations_that_are_apart(fm, coll):
     assert coll.proven_free(GIVEN + 0.05 * rng.standard_normal((200, NTHETA))).all()
 
 
+def test_an_answer_does_not_depend_on_the_queries_before_it(fm, coll):
+    """Row 9623 of 20 000 random rows (seed 0) has the gripper 9.4 mm inside the torso. With coal's
+    cached GJK guess it was reported free after the rows before it and colliding alone; every
+    request starts from coal's default guess now (collision.history_free)."""
+    th = fm.random_theta(np.random.default_rng(0), 9624)
+    assert _min_distance(coll, th[-1]) < -5e-3  # a real penetration
+    assert coll.colliding(th[-1:])[0]
+    assert coll.colliding(th)[-1]
+    assert coll.colliding_reference(th)[-1]
+
+
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 40), scale=st.floats(0.0, 1.0))
 def test_collision_property(fm, coll, seed, n, scale):

@@ -15,6 +15,7 @@ apart go to coal, so the answer is coal's on every row (tested against the plain
 from __future__ import annotations
 
 import math
+import warnings
 
 import coal
 import numpy as np
@@ -147,6 +148,21 @@ class ThetaToQ:
         return q
 
 
+def history_free(gdata: pin.GeometryData) -> None:
+    """Make every collision request of ``gdata`` start GJK from coal's default guess.
+
+    By default coal starts each pair's GJK from the separating direction that pair's previous
+    query cached, so an answer depended on the queries before it: of 20 000 random rows
+    (seed 0), row 9623, with the gripper 9.4 mm inside the torso, was reported free after the
+    rows before it and colliding alone. Each request's cached-guess switch is turned off too
+    (coal 3 still honours it, though deprecated, whatever ``gjk_initial_guess`` says)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        for req in gdata.collisionRequests:
+            req.gjk_initial_guess = coal.GJKInitialGuess.DefaultGuess
+            req.enable_cached_gjk_guess = False
+
+
 class SelfCollision:
     """``SelfCollision(model).colliding(theta (N, 8)) -> (N,) bool``."""
 
@@ -172,6 +188,8 @@ class SelfCollision:
                       for cp in self.geom.collisionPairs]
         # The batch path: one C++ call over all rows (same coal calls as the per-row loop).
         self._pool = pin.GeometryPool(self.model, self.geom, 1)
+        for gd in (self.gdata, *self._pool.getGeometryDatas()):
+            history_free(gd)
         self.theta_to_q = ThetaToQ(model)
         self._broad = self._broad_phase_data()
         self.proven_free(np.zeros((1, 8)))  # compile / load the cache now
