@@ -65,7 +65,7 @@ def default_urdf() -> Path:
 
 
 @njit(cache=True, nogil=True)
-def _wrap1(a):  # pragma: no cover - compiled
+def wrap_scalar(a):  # pragma: no cover - compiled
     """wrap_angle of one float64: the same two operations as the numpy path (numba's float % is
     Python's, i.e. numpy's remainder; equal bit for bit, tested)."""
     w = (a + _PI) % _TWO_PI - _PI
@@ -76,7 +76,7 @@ def _wrap1(a):  # pragma: no cover - compiled
 def _wrap_flat(a, out):  # pragma: no cover - compiled
     """wrap_angle of a (n,) float64 into out (n,)."""
     for i in range(a.shape[0]):
-        out[i] = _wrap1(a[i])
+        out[i] = wrap_scalar(a[i])
 
 
 @njit(cache=True, nogil=True)
@@ -84,7 +84,7 @@ def _wrapped_delta_1d(theta, ref, cont, out):  # pragma: no cover - compiled
     """FetchModel.wrapped_delta of theta (8,) and ref (8,) float64 into out (8,)."""
     for i in range(theta.shape[0]):
         d = theta[i] - ref[i]
-        out[i] = _wrap1(d) if cont[i] else d
+        out[i] = wrap_scalar(d) if cont[i] else d
 
 
 def wrap_angle(a):

@@ -355,13 +355,21 @@ def heading_cost(theta_bar: np.ndarray, r_window: np.ndarray, weight: float,
     per step, so psi turns sideways or backwards: on A with H = 8, -119 and -86 degrees at
     steps 0 and 10, against the walk's +2 and +5 (the same at the end of A and B).
     """
+    psi = heading_direction(r_window, drift_xy) if weight != 0 else None
+    if psi is None:
+        return np.zeros(len(theta_bar))
+    return weight * wrap_angle(theta_bar[:, 0] - psi) ** 2
+
+
+def heading_direction(r_window: np.ndarray, drift_xy: np.ndarray | None = None) -> float | None:
+    """psi of :func:`heading_cost` (rad) for r_window (H+1, 6), or None when the motion is
+    shorter than :data:`HEADING_MIN`."""
     dxy = r_window[-1, :2] - r_window[1, :2]  # H >= 1 (riccati.check_horizon): two rows at least
     if drift_xy is not None:
         dxy = dxy - (len(r_window) - 2) * np.asarray(drift_xy, dtype=float)
-    if weight == 0 or float(np.hypot(dxy[0], dxy[1])) < HEADING_MIN:
-        return np.zeros(len(theta_bar))
-    psi = np.arctan2(dxy[1], dxy[0])
-    return weight * wrap_angle(theta_bar[:, 0] - psi) ** 2
+    if float(np.hypot(dxy[0], dxy[1])) < HEADING_MIN:
+        return None
+    return float(np.arctan2(dxy[1], dxy[0]))
 
 
 @functools.lru_cache(maxsize=1 << 14)  # a grid worker meets each (seed, step) once per PO method, Q and eta
@@ -408,6 +416,7 @@ class Planner:
         # the mean drift per step a forecast window holds (drift 'mean'); the nominal one has none
         self._window_drift = (self.dist_true.D @ self.dist_true.alpha)[:2] if config.drift == "mean" else None
         self._fused = FusedEvaluator(self.model) if config.evaluator == "compiled" else None
+        self._rho_pow: np.ndarray | None = None  # (H, 1) rho^k of offsets(), on its first call
         self.step = 0
         self.target: np.ndarray | None = None  # theta_bar* of the transition under way (carry_over)
         self.last: tuple | None = None  # (step, theta0, base_xy, u clipped) of the last stateful plan (lag_gain)
@@ -481,6 +490,10 @@ class Planner:
         cfg = self.config
         if cfg.price == "kappa" and cfg.limit_weight == 0 and cfg.heading_weight == 0:
             return None
+        if self._fused is not None:  # the statements below in one compiled pass (equal bit for bit)
+            psi = heading_direction(r_window, self._window_drift) if cfg.heading_weight > 0 else None
+            return self._fused.variant_extra(cand, theta0, self._W, cfg.price == "executed", cfg.limit_weight,
+                                             cfg.limit_margin, cfg.heading_weight, psi)
         extra = np.zeros(len(cand))
         if cfg.price == "executed":
             delta = self.model.wrapped_delta(cand, theta0)
@@ -598,8 +611,10 @@ class Planner:
         (``spread``) ``rho^k u_bar`` with ``rho = 1 - dt / tau`` (none after step 0 otherwise)."""
         cfg = self.config
         off = np.zeros((cfg.H, NU))
-        rho = max(0.0, 1.0 - cfg.dt / cfg.tau) if cfg.spread else 0.0
-        off[:, 1:] = u_bar[None] * rho ** np.arange(cfg.H)[:, None]
+        if self._rho_pow is None:
+            rho = max(0.0, 1.0 - cfg.dt / cfg.tau) if cfg.spread else 0.0
+            self._rho_pow = rho ** np.arange(cfg.H)[:, None]
+        off[:, 1:] = u_bar[None] * self._rho_pow
         return off
 
     def joint_path(self, theta0: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -614,6 +629,8 @@ class Planner:
     def feasible(self, theta0: np.ndarray, u_total: np.ndarray) -> bool:
         """Whether inputs u_total (H, 9) keep within the velocity limits and take no bounded joint
         past its limits (the QP's constraints)."""
+        if self._fused is not None:  # the statements below, compiled (equal, tested)
+            return self._fused.feasible(theta0, u_total, self.config.dt)
         lim = self.model.limits
         if (np.abs(u_total) > lim.u_max).any():
             return False

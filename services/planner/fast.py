@@ -15,7 +15,7 @@ import numpy as np
 import pinocchio as pin
 from numba import njit
 
-from services.domain.robot import NPOSE, NTHETA, NU, FetchModel
+from services.domain.robot import NPOSE, NTHETA, NU, FetchModel, wrap_scalar
 from services.planner.riccati import _kernel
 
 TWO_PI = 2.0 * math.pi
@@ -86,6 +86,68 @@ def _fused(Hom, Jw, cand, theta0, base_xy, r0, d, lower, upper, cont, dt, kappa,
     _kernel(B, Rinv, Q, d, DSD, e0, cH, J_out, P0, q0)
 
 
+@njit(cache=True, nogil=True)
+def _variant_extra(cand, theta0, cont, W, executed, bounded, lo, hi, limit_weight, margin,
+                   heading_weight, psi, has_psi, out):  # pragma: no cover - compiled
+    """The variant's part of c(H) of each candidate (N, 8) into out (N,): the numpy statements of
+    ``Planner.variant_terminal`` (``extra = 0; += d'Wd; += w_l barrier; += w_h wrap(phi - psi)^2``)
+    with their arithmetic in their order. d'Wd sums ``(d_i W_ij) d_j`` over i, then j, as einsum's
+    loop does for the diagonal W the planner builds; the barrier's 4-term sum runs in joint order
+    as numpy's reduction does (tests compare bit for bit)."""
+    d = np.empty(cand.shape[1])
+    for n in range(cand.shape[0]):
+        e = 0.0
+        if executed:
+            for i in range(cand.shape[1]):
+                x = cand[n, i] - theta0[i]
+                d[i] = wrap_scalar(x) if cont[i] else x
+            acc = 0.0
+            for i in range(cand.shape[1]):
+                for j in range(cand.shape[1]):
+                    acc += d[i] * W[i, j] * d[j]
+            e = e + acc
+        if limit_weight > 0:
+            s = 0.0
+            first = True
+            for i in range(cand.shape[1]):
+                if bounded[i]:
+                    t = cand[n, i]
+                    m = min(t - lo[i], hi[i] - t)
+                    y = 1.0 - m / margin
+                    y = y if y > 0.0 else 0.0
+                    s = y * y if first else s + y * y
+                    first = False
+            e = e + limit_weight * s
+        if heading_weight > 0:
+            if has_psi:
+                w = wrap_scalar(cand[n, 0] - psi)
+                e = e + heading_weight * (w * w)
+            else:
+                e = e + 0.0
+        out[n] = e
+
+
+@njit(cache=True, nogil=True)
+def _feasible(theta0, u_total, u_max, bounded, lo, hi, dt):  # pragma: no cover - compiled
+    """``Planner.feasible``: |u_total (H, 9)| within u_max (9,) and the bounded joints' path
+    ``theta0 + dt cumsum(u)`` (sequential, as numpy's cumsum) within [lo, hi]."""
+    H = u_total.shape[0]
+    for k in range(H):
+        for i in range(u_total.shape[1]):
+            if abs(u_total[k, i]) > u_max[i]:
+                return False
+    for j in range(theta0.shape[0]):
+        if not bounded[j]:
+            continue
+        c = 0.0
+        for k in range(H):
+            c = u_total[k, j + 1] if k == 0 else c + u_total[k, j + 1]
+            p = theta0[j] + dt * c
+            if not (p >= lo[j] and p <= hi[j]):
+                return False
+    return True
+
+
 class FusedEvaluator:
     """Evaluate candidate sets for one model; holds one Pinocchio ``Data`` (one per worker)."""
 
@@ -96,6 +158,8 @@ class FusedEvaluator:
         self._lower = np.ascontiguousarray(lim.lower)
         self._upper = np.ascontiguousarray(lim.upper)
         self._cont = np.ascontiguousarray(lim.continuous)
+        self._bounded = ~self._cont
+        self._u_max = np.ascontiguousarray(lim.u_max, dtype=float)
         self._idx_q = np.ascontiguousarray(model._idx_q)
         self._nq_j = np.ascontiguousarray(model._nq_j)
 
@@ -120,3 +184,16 @@ class FusedEvaluator:
         _fused(Hom, Jw, cand, theta0, base_xy, r0, d, self._lower, self._upper, self._cont,
                float(dt), float(kappa), float(w_theta), Rinv, Q, DSD, B, e0, cH, J, P0, q0)
         return J, B, e0, cH
+
+    def variant_extra(self, cand, theta0, W, executed, limit_weight, margin, heading_weight, psi):
+        """:func:`_variant_extra` of cand (N, 8) checked -> (N,); psi None: no heading term."""
+        out = np.empty(cand.shape[0])
+        _variant_extra(np.ascontiguousarray(cand, dtype=float), theta0, self._cont, W, bool(executed),
+                       self._bounded, self._lower, self._upper, float(limit_weight), float(margin),
+                       float(heading_weight), 0.0 if psi is None else float(psi), psi is not None, out)
+        return out
+
+    def feasible(self, theta0, u_total, dt) -> bool:
+        """:func:`_feasible` of theta0 (8,) and u_total (H, 9), float64."""
+        return bool(_feasible(theta0, np.ascontiguousarray(u_total), self._u_max, self._bounded,
+                              self._lower, self._upper, float(dt)))
