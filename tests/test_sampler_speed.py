@@ -18,7 +18,7 @@ from services.domain.fastfk import FastFK
 from services.domain.robot import NTHETA, FetchModel, wrap_angle
 from services.domain.scenario import THETA_GIVEN
 from services.sampler.collision import BROAD_MARGIN, SelfCollision, ThetaToQ
-from services.sampler.sampler import CVAESampler, filter_reference
+from services.sampler.sampler import CVAESampler, _unwrap_offset, filter_reference
 
 GIVEN = np.array(THETA_GIVEN, dtype=float)
 
@@ -227,6 +227,22 @@ def test_generate_equals_the_plain_reference(fm, samplers, name):
         assert got.note.startswith(ref.note), (got.note, ref.note)
         n_fallback += got.fallback
     assert 0 < n_fallback < len(inputs)  # both branches compared
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 2**32 - 1), spread=st.sampled_from([0.1, 3.0, 40.0, 1e6]))
+def test_decode_unwrap_equals_the_numpy_statements(fm, seed, spread):
+    """decode()'s compiled offset of the continuous joints against the numpy statements it
+    replaced, bit for bit, with angles from near zero to far outside [-pi, pi] and odd multiples of pi."""
+    rng = np.random.default_rng(seed)
+    cont = fm.limits.continuous
+    theta0 = GIVEN + rng.normal(0, spread, NTHETA)
+    theta0[rng.integers(0, NTHETA)] = rng.integers(-9, 10) * np.pi
+    offset_ref = np.where(cont, theta0 - wrap_angle(theta0), 0.0)
+    offset, th0w = np.empty(NTHETA), np.empty(NTHETA)
+    _unwrap_offset(theta0, cont, offset, th0w)
+    assert np.array_equal(offset, offset_ref)
+    assert np.array_equal(th0w, theta0 - offset_ref)
 
 
 def test_single_configuration_fk_equals_the_batch_of_one(fm):

@@ -28,7 +28,7 @@ import torch
 from numba import njit
 
 from services.domain.errors import DarcValueError, check_array
-from services.domain.robot import NTHETA, FetchModel, wrap_angle
+from services.domain.robot import NTHETA, FetchModel, wrap_angle, wrap_scalar
 from services.domain.candidates import CandidateSet, draw_rng
 from services.domain.fastfk import FastDLS, FastFK, _fk
 from services.sampler.collision import SelfCollision
@@ -132,6 +132,28 @@ def _within(th, bounded, lo, hi, out):  # pragma: no cover - compiled
         out[i] = ok
 
 
+@njit(cache=True, nogil=True)
+def _limit_state(theta0, bounded, lo, hi, lo_tol, hi_tol):  # pragma: no cover - compiled
+    """The first bounded joint of theta0 (8,) beyond [lo_tol, hi_tol], or -1; with none, the
+    bounded joints clipped to [lo, hi] in place (np.clip's max-then-min: the same values)."""
+    for i in range(theta0.shape[0]):
+        if bounded[i] and (theta0[i] < lo_tol[i] or theta0[i] > hi_tol[i]):
+            return i
+    for i in range(theta0.shape[0]):
+        if bounded[i]:
+            theta0[i] = min(max(theta0[i], lo[i]), hi[i])
+    return -1
+
+
+@njit(cache=True, nogil=True)
+def _unwrap_offset(theta0, cont, offset, th0w):  # pragma: no cover - compiled
+    """offset (8,) = theta0 - wrap_angle(theta0) on the continuous joints (0 elsewhere) and
+    th0w = theta0 - offset: the numpy statements of :meth:`CVAESampler.decode`, same arithmetic."""
+    for i in range(theta0.shape[0]):
+        offset[i] = theta0[i] - wrap_scalar(theta0[i]) if cont[i] else 0.0
+        th0w[i] = theta0[i] - offset[i]
+
+
 def filter_reference(sampler: "CVAESampler", cand: np.ndarray, s: np.ndarray, theta0: np.ndarray):
     """The numpy statements :func:`_filter` replaces (the reference): returns
     (cand (n, 8), err (n, 6), score (n,), n_lim)."""
@@ -217,6 +239,8 @@ class CVAESampler:
         if engine == "numpy":
             self._filter(np.zeros((1, NTHETA)), np.zeros(6), np.zeros(NTHETA))  # compile / load the caches now
         self._within(np.zeros((1, NTHETA)))
+        _limit_state((self._lo + self._hi) / 2, self._bounded, self._lo, self._hi, self._lo_tol, self._hi_tol)
+        _unwrap_offset(np.zeros(NTHETA), self._cont, np.empty(NTHETA), np.empty(NTHETA))
 
     # ------------------------------------------------------------------ checks
     def _check(self, theta0, K):
@@ -227,15 +251,12 @@ class CVAESampler:
             raise DarcValueError(f"K: expected an integer >= 1 but found {K!r}")
         if self.n_samples < K:
             raise DarcValueError(f"n_samples: expected >= K = {K} but found {self.n_samples}")
-        b = self._bounded
-        bad = np.where(b & ((theta0 < self._lo_tol) | (theta0 > self._hi_tol)))[0]
-        if len(bad):
-            i = int(bad[0])
+        # check_array made a copy: a measured state a hair past a limit (sag, encoder) is drawn
+        # around the limit (clipped in place when no joint is further out)
+        i = _limit_state(theta0, self._bounded, self._lo, self._hi, self._lo_tol, self._hi_tol)
+        if i >= 0:
             raise DarcValueError(f"theta0: expected joint {i} within [{self._lo[i]:.4g}, {self._hi[i]:.4g}] "
                                  f"(+- {LIMIT_TOLERANCE} rad) but found {theta0[i]:.6g}")
-        # check_array made a copy: a measured state a hair past a limit (sag, encoder) is drawn
-        # around the limit
-        theta0[b] = np.clip(theta0[b], self._lo[b], self._hi[b])
         return theta0, int(K)
 
     def _filter(self, cand: np.ndarray, s: np.ndarray, theta0: np.ndarray):
@@ -269,8 +290,9 @@ class CVAESampler:
     def decode(self, theta0: np.ndarray, s: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
         """Raw CVAE samples (n, 8) for condition (s, theta0); continuous joints unwrapped
         back next to ``theta0``."""
-        offset = np.where(self._cont, theta0 - wrap_angle(theta0), 0.0)
-        th0w = theta0 - offset
+        theta0 = np.ascontiguousarray(theta0, dtype=np.float64)
+        offset, th0w = np.empty(NTHETA), np.empty(NTHETA)
+        _unwrap_offset(theta0, self._cont, offset, th0w)
         if self._np_decoder is not None:
             return self._np_decoder(rng.standard_normal((n, self.net.latent)), s, th0w) + offset
         xi = rng.standard_normal((n, self.net.latent)).astype(np.float32)
