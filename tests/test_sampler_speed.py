@@ -18,7 +18,7 @@ from services.domain.fastfk import FastFK
 from services.domain.robot import NTHETA, FetchModel, wrap_angle
 from services.domain.scenario import THETA_GIVEN
 from services.sampler.collision import BROAD_MARGIN, SelfCollision, ThetaToQ
-from services.sampler.sampler import CVAESampler, _unwrap_offset, filter_reference
+from services.sampler.sampler import CVAESampler, _limit_state, _unwrap_offset, filter_reference
 
 GIVEN = np.array(THETA_GIVEN, dtype=float)
 
@@ -243,6 +243,23 @@ def test_decode_unwrap_equals_the_numpy_statements(fm, seed, spread):
     _unwrap_offset(theta0, cont, offset, th0w)
     assert np.array_equal(offset, offset_ref)
     assert np.array_equal(th0w, theta0 - offset_ref)
+
+
+@settings(max_examples=100, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_limit_clip_equals_np_clip(seed):
+    """The sampler's compiled clip of theta0 against np.clip, bit for bit, on values at, beyond
+    and within bounds that include signed zeros."""
+    rng = np.random.default_rng(seed)
+    lo = rng.choice([-1.0, -0.0, 0.0, -2.5], NTHETA)
+    hi = lo + rng.choice([0.0, 1e-300, 1.0, 3.0], NTHETA)
+    bounded = rng.random(NTHETA) < 0.7
+    x = np.where(rng.random(NTHETA) < 0.5, rng.choice([lo, hi, -lo, -hi], axis=0), rng.uniform(-4, 4, NTHETA))
+    got = x.copy()
+    assert _limit_state(got, bounded, lo, hi, np.full(NTHETA, -np.inf), np.full(NTHETA, np.inf)) == -1
+    ref = x.copy()
+    ref[bounded] = np.clip(ref[bounded], lo[bounded], hi[bounded])
+    assert np.array_equal(got.view(np.int64), ref.view(np.int64))
 
 
 def test_single_configuration_fk_equals_the_batch_of_one(fm):

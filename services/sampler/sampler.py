@@ -135,13 +135,15 @@ def _within(th, bounded, lo, hi, out):  # pragma: no cover - compiled
 @njit(cache=True, nogil=True)
 def _limit_state(theta0, bounded, lo, hi, lo_tol, hi_tol):  # pragma: no cover - compiled
     """The first bounded joint of theta0 (8,) beyond [lo_tol, hi_tol], or -1; with none, the
-    bounded joints clipped to [lo, hi] in place (np.clip's max-then-min: the same values)."""
+    bounded joints clipped to [lo, hi] in place as np.clip does a finite value (``x > lo ? x : lo``,
+    then ``x < hi ? x : hi``: a bound equal to x is taken, signed zeros included)."""
     for i in range(theta0.shape[0]):
         if bounded[i] and (theta0[i] < lo_tol[i] or theta0[i] > hi_tol[i]):
             return i
     for i in range(theta0.shape[0]):
         if bounded[i]:
-            theta0[i] = min(max(theta0[i], lo[i]), hi[i])
+            x = theta0[i] if theta0[i] > lo[i] else lo[i]
+            theta0[i] = x if x < hi[i] else hi[i]
     return -1
 
 
