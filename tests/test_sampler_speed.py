@@ -7,14 +7,17 @@ exactly (np.array_equal, not allclose) what the per-row numpy / Pinocchio code g
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pinocchio as pin
+from numba import njit
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from services.domain.candidates import CandidateSet, dls_refine
-from services.domain.fastfk import FastFK
+from services.domain.fastfk import FastFK, _fk, chain
 from services.domain.robot import NTHETA, FetchModel, wrap_angle
 from services.domain.scenario import THETA_GIVEN
 from services.sampler.collision import BROAD_MARGIN, SelfCollision, ThetaToQ
@@ -260,6 +263,67 @@ def test_limit_clip_equals_np_clip(seed):
     ref = x.copy()
     ref[bounded] = np.clip(ref[bounded], lo[bounded], hi[bounded])
     assert np.array_equal(got.view(np.int64), ref.view(np.int64))
+
+
+@njit(cache=False)
+def _fk_full_products(theta, Rs, ps, ax, Ree, pee, out):  # pragma: no cover - compiled
+    """The batch FK as full 3 x 3 products: p += R p_k, T = R R_k, R = T Rot(axis, q) (the
+    reference the short form of services.domain.fastfk._fk must equal)."""
+    R, T, A, p = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty(3)
+    for n in range(theta.shape[0]):
+        R[:] = np.eye(3)
+        p[:] = 0.0
+        for k in range(Rs.shape[0]):
+            for i in range(3):
+                p[i] += R[i, 0] * ps[k, 0] + R[i, 1] * ps[k, 1] + R[i, 2] * ps[k, 2]
+            for i in range(3):
+                for j in range(3):
+                    T[i, j] = R[i, 0] * Rs[k, 0, j] + R[i, 1] * Rs[k, 1, j] + R[i, 2] * Rs[k, 2, j]
+            c, s = math.cos(theta[n, k]), math.sin(theta[n, k])
+            a = ax[k]
+            b, d = (a + 1) % 3, (a + 2) % 3
+            A[:] = 0.0
+            A[a, a], A[b, b], A[b, d], A[d, b], A[d, d] = 1.0, c, -s, s, c
+            for i in range(3):
+                for j in range(3):
+                    R[i, j] = T[i, 0] * A[0, j] + T[i, 1] * A[1, j] + T[i, 2] * A[2, j]
+        for i in range(3):
+            out[n, i] = p[i] + R[i, 0] * pee[0] + R[i, 1] * pee[1] + R[i, 2] * pee[2]
+        for i in range(3):
+            for j in range(3):
+                T[i, j] = R[i, 0] * Ree[0, j] + R[i, 1] * Ree[1, j] + R[i, 2] * Ree[2, j]
+        out[n, 3] = math.atan2(T[2, 1], T[2, 2])
+        out[n, 4] = math.atan2(-T[2, 0], math.hypot(T[0, 0], T[1, 0]))
+        out[n, 5] = math.atan2(T[1, 0], T[0, 0])
+
+
+@pytest.mark.parametrize("placements", ["ours", "rotated"])
+def test_batch_fk_equals_the_full_products(fm, placements):
+    """The filter's FK drops the terms of its products with an exact 0 or 1 factor. On our chain
+    (identity placement rotations) and on one with rotated placements it equals the full products
+    to the bit on random rows. Where joint angles are exactly 0 or multiples of pi / 2, an exactly
+    zero rotation entry may take the other sign of zero, and so may an angle of 0 or pi that
+    atan2 gives from it (+-0, +-pi); nothing else differs (the decoded candidates the filter
+    sees are never exact)."""
+    Rs, ps, ax, Ree, pee = chain(fm)
+    rng = np.random.default_rng(11)
+    if placements == "rotated":
+        Rs = np.array([pin.exp3(rng.normal(size=3)) for _ in Rs])
+        Ree = pin.exp3(rng.normal(size=3))
+    th = rng.uniform(-7.0, 7.0, (200_000, NTHETA))
+    got, ref = np.empty((len(th), 6)), np.empty((len(th), 6))
+    _fk(th, Rs, ps, ax, Ree, pee, got)
+    _fk_full_products(th, Rs, ps, ax, Ree, pee, ref)
+    assert np.array_equal(got.view(np.int64), ref.view(np.int64))
+    th[rng.random(th.shape) < 0.3] = 0.0
+    special = rng.random(th.shape) < 0.2
+    th[special] = rng.integers(-4, 5, int(special.sum())) * (np.pi / 2)
+    _fk(th, Rs, ps, ax, Ree, pee, got)
+    _fk_full_products(th, Rs, ps, ax, Ree, pee, ref)
+    assert np.array_equal(got[:, :3], ref[:, :3])
+    differ = got.view(np.int64) != ref.view(np.int64)
+    assert np.all((np.abs(ref[differ]) == np.pi) | (ref[differ] == 0.0))
+    assert np.array_equal(np.abs(got), np.abs(ref))
 
 
 def test_single_configuration_fk_equals_the_batch_of_one(fm):

@@ -47,38 +47,51 @@ def joint_chain(m) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 @njit(cache=True, nogil=True)
+def _identity_rotations(Rs):  # pragma: no cover - compiled
+    """(8,) bool: whether joint k's placement rotation Rs[k] is exactly the identity."""
+    out = np.empty(Rs.shape[0], dtype=np.bool_)
+    for k in range(Rs.shape[0]):
+        ok = True
+        for i in range(3):
+            for j in range(3):
+                if Rs[k, i, j] != (1.0 if i == j else 0.0):
+                    ok = False
+        out[k] = ok
+    return out
+
+
+@njit(cache=True, nogil=True)
 def _fk(theta, Rs, ps, ax, Ree, pee, out):  # pragma: no cover - compiled
+    """s (N, 6) of theta (N, 8) into out. Per joint: ``p += R p_k``, ``T = R R_k`` (``T = R`` when
+    R_k is the identity, as every joint of our URDF), then R = T Rot(axis, q) with only the two
+    columns the rotation mixes computed (``R[:, b] = T_b c + T_d s``, ``R[:, d] = T_b (-s) + T_d c``):
+    the full 3 x 3 products' terms with an exact 0 or 1 factor dropped. Equal to the full products
+    to the bit (tests/test_sampler_speed.py) but for the sign of an exactly zero rotation entry,
+    which shows only as +-0 or +-pi angles of configurations with exact joint angles (0, pi / 2)."""
     N = theta.shape[0]
     R = np.empty((3, 3))
     T = np.empty((3, 3))
-    A = np.empty((3, 3))
     p = np.empty(3)
+    ident = _identity_rotations(Rs)
     for n in range(N):
         for i in range(3):
             p[i] = 0.0
             for j in range(3):
                 R[i, j] = 1.0 if i == j else 0.0
         for k in range(Rs.shape[0]):
-            # p += R p_k ; R = R R_k Rot(axis, q)
             for i in range(3):
                 p[i] += R[i, 0] * ps[k, 0] + R[i, 1] * ps[k, 1] + R[i, 2] * ps[k, 2]
             for i in range(3):
                 for j in range(3):
-                    T[i, j] = R[i, 0] * Rs[k, 0, j] + R[i, 1] * Rs[k, 1, j] + R[i, 2] * Rs[k, 2, j]
+                    T[i, j] = R[i, j] if ident[k] else R[i, 0] * Rs[k, 0, j] + R[i, 1] * Rs[k, 1, j] + R[i, 2] * Rs[k, 2, j]
             c, s = math.cos(theta[n, k]), math.sin(theta[n, k])
-            for i in range(3):
-                for j in range(3):
-                    A[i, j] = 0.0
             a = ax[k]
             b, d = (a + 1) % 3, (a + 2) % 3
-            A[a, a] = 1.0
-            A[b, b] = c
-            A[b, d] = -s
-            A[d, b] = s
-            A[d, d] = c
             for i in range(3):
-                for j in range(3):
-                    R[i, j] = T[i, 0] * A[0, j] + T[i, 1] * A[1, j] + T[i, 2] * A[2, j]
+                tb, td = T[i, b], T[i, d]
+                R[i, a] = T[i, a]
+                R[i, b] = tb * c + td * s
+                R[i, d] = tb * (-s) + td * c
         for i in range(3):
             out[n, i] = p[i] + R[i, 0] * pee[0] + R[i, 1] * pee[1] + R[i, 2] * pee[2]
         for i in range(3):
@@ -108,14 +121,16 @@ def _fk_jac_one(th, Rs, ps, ax, Ree, pee, s, J):  # pragma: no cover - compiled
     """s (6,) and the Euler-rate Jacobian J (6, 8) of one configuration (geometric Jacobian
     of the serial chain, then E(rpy)^-1 on the angular rows)."""
     nj = Rs.shape[0]
-    _fk_jac_into(th, Rs, ps, ax, Ree, pee, s, J, np.empty((3, 3)), np.empty(3), np.empty((nj, 3)),
-                 np.empty((nj, 3)), np.empty((3, 3)), np.empty(3))
+    _fk_jac_into(th, Rs, ps, ax, Ree, pee, _identity_rotations(Rs), True, s, J, np.empty((3, 3)), np.empty(3),
+                 np.empty((nj, 3)), np.empty((nj, 3)), np.empty((3, 3)), np.empty(3))
 
 
 @njit(cache=True, nogil=True)
-def _fk_jac_into(th, Rs, ps, ax, Ree, pee, s, J, R, p, axes, orig, T, pe):  # pragma: no cover - compiled
+def _fk_jac_into(th, Rs, ps, ax, Ree, pee, ident, with_jac, s, J, R, p, axes, orig, T, pe):  # pragma: no cover - compiled
     """:func:`_fk_jac_one` on work arrays the caller owns: R (3, 3), p (3,), axes (8, 3),
-    orig (8, 3), T (3, 3), pe (3,) (a loop of calls allocates nothing)."""
+    orig (8, 3), T (3, 3), pe (3,) (a loop of calls allocates nothing). ident (8,):
+    :func:`_identity_rotations` of Rs (``T = R`` where R_k is the identity, the product's value);
+    with_jac False: s only, J left as it was."""
     nj = Rs.shape[0]
     for i in range(3):
         p[i] = 0.0
@@ -126,7 +141,7 @@ def _fk_jac_into(th, Rs, ps, ax, Ree, pee, s, J, R, p, axes, orig, T, pe):  # pr
             p[i] += R[i, 0] * ps[k, 0] + R[i, 1] * ps[k, 1] + R[i, 2] * ps[k, 2]
         for i in range(3):
             for j in range(3):
-                T[i, j] = R[i, 0] * Rs[k, 0, j] + R[i, 1] * Rs[k, 1, j] + R[i, 2] * Rs[k, 2, j]
+                T[i, j] = R[i, j] if ident[k] else R[i, 0] * Rs[k, 0, j] + R[i, 1] * Rs[k, 1, j] + R[i, 2] * Rs[k, 2, j]
         a = ax[k]
         for i in range(3):
             axes[k, i] = T[i, a]
@@ -147,6 +162,8 @@ def _fk_jac_into(th, Rs, ps, ax, Ree, pee, s, J, R, p, axes, orig, T, pe):  # pr
     pitch = math.atan2(-T[2, 0], math.hypot(T[0, 0], T[1, 0]))
     yaw = math.atan2(T[1, 0], T[0, 0])
     s[0], s[1], s[2], s[3], s[4], s[5] = pe[0], pe[1], pe[2], roll, pitch, yaw
+    if not with_jac:
+        return
     cp, sp, cy, sy = math.cos(pitch), math.sin(pitch), math.cos(yaw), math.sin(yaw)
     for k in range(nj):
         w0, w1, w2 = axes[k, 0], axes[k, 1], axes[k, 2]
@@ -174,9 +191,10 @@ def _dls(theta, target, iters, lam2, Rs, ps, ax, Ree, pee, err_out):  # pragma: 
     A = np.empty((6, 7))
     e = np.empty(6)
     R, p, axes, orig, T, pe = np.empty((3, 3)), np.empty(3), np.empty((nj, 3)), np.empty((nj, 3)), np.empty((3, 3)), np.empty(3)
+    ident = _identity_rotations(Rs)
     for n in range(N):
-        for it in range(iters + 1):
-            _fk_jac_into(theta[n], Rs, ps, ax, Ree, pee, s, J, R, p, axes, orig, T, pe)
+        for it in range(iters + 1):  # the last pass needs the pose error only, not J
+            _fk_jac_into(theta[n], Rs, ps, ax, Ree, pee, ident, it < iters, s, J, R, p, axes, orig, T, pe)
             for i in range(6):
                 e[i] = target[i] - s[i]
             for i in range(3, 6):
@@ -184,12 +202,13 @@ def _dls(theta, target, iters, lam2, Rs, ps, ax, Ree, pee, err_out):  # pragma: 
             if it == iters:
                 break
             # (J J' + lam2 I) x = e, Gauss-Jordan with partial pivoting; theta += J' x
-            for i in range(6):
-                for j in range(6):
+            for i in range(6):  # symmetric: A[j, i] sums the same products in the same order
+                for j in range(i, 6):
                     acc = lam2 if i == j else 0.0
                     for k in range(nj):
                         acc += J[i, k] * J[j, k]
                     A[i, j] = acc
+                    A[j, i] = acc
                 A[i, 6] = e[i]
             for col in range(6):
                 piv = col

@@ -267,7 +267,8 @@ class FetchModel:
         M = data.oMf[self.ee_frame]
         s = np.empty(6)
         s[:3] = M.translation
-        s[3:] = rpy_from_matrix(M.rotation[None])[0]
+        R = M.rotation  # rpy_from_matrix's three arctan2 as one call on 3 lanes (equal bit for bit, tested)
+        s[3:] = np.arctan2(np.array((R[2, 1], -R[2, 0], R[1, 0])), np.array((R[2, 2], np.hypot(R[0, 0], R[1, 0]), R[0, 0])))
         return s
 
     def fk_jacobian(self, theta: np.ndarray, data: pin.Data | None = None):
