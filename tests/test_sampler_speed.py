@@ -374,3 +374,39 @@ def test_draw_rng_gives_default_rngs_stream_in_every_thread():
     assert isinstance(draw_rng(None), np.random.Generator)
     with pytest.raises(ValueError):
         draw_rng(-1)
+
+
+def test_seeded_normals_are_the_seeds_stream_and_cannot_be_changed():
+    """The latent draws' memo gives ``default_rng(seed).standard_normal`` to the bit, on a first
+    draw, on a memo hit and after the entry was evicted; its arrays are read-only (a caller that
+    wrote into one would change every later draw of that seed); a Generator is drawn from."""
+    from services.domain.candidates import NORMALS_CACHE, _normals, seeded_normals
+
+    _normals.cache_clear()
+    ref = np.random.default_rng(123).standard_normal((100, 20))
+    first = seeded_normals(123, 100, 20)
+    assert np.array_equal(first, ref) and seeded_normals(np.int64(123), 100, 20) is first
+    with pytest.raises(ValueError):
+        first[0, 0] = 0.0
+    for seed in range(NORMALS_CACHE + 1):  # evicts 123
+        seeded_normals(10_000 + seed, 2, 3)
+    again = seeded_normals(123, 100, 20)
+    assert again is not first and np.array_equal(again, ref)
+    g = np.random.default_rng(123)
+    assert np.array_equal(seeded_normals(g, 100, 20), ref)
+    assert not np.array_equal(seeded_normals(g, 100, 20), ref)  # the Generator moved on
+
+
+@pytest.mark.parametrize("name", ["cvae", "cvae-raw"])
+def test_generate_from_a_seed_equals_generate_from_its_generator(samplers, name):
+    """A draw from an int seed (latent draws from the memo, also on a hit) equals the draw from
+    ``default_rng(seed)`` (no memo), candidates and note."""
+    smp = samplers[name]
+    rng = np.random.default_rng(5)
+    for i in range(6):
+        theta0 = GIVEN + 0.05 * rng.standard_normal(NTHETA)
+        for _ in range(2):
+            a = smp.generate(theta0, 20, 900 + i)
+            b = smp.generate(theta0, 20, np.random.default_rng(900 + i))
+            assert np.array_equal(a.theta, b.theta) and np.array_equal(a.pose_error, b.pose_error)
+            assert a.note == b.note

@@ -62,6 +62,30 @@ def draw_rng(rng: int | np.random.Generator | None) -> np.random.Generator:
     return g
 
 
+
+NORMALS_CACHE = 1024
+"""Entries of :func:`seeded_normals`'s memo: more than the draws of one episode (500 steps), so
+the episodes of a bundle that draw at the same seeds find them (16 MB at 100 x 20)."""
+
+
+@functools.lru_cache(maxsize=NORMALS_CACHE)
+def _normals(seed: int, n: int, m: int) -> np.ndarray:
+    out = draw_rng(seed).standard_normal((n, m))
+    out.flags.writeable = False
+    return out
+
+
+def seeded_normals(rng: int | np.random.Generator | None, n: int, m: int) -> np.ndarray:
+    """``draw_rng(rng).standard_normal((n, m))``, the same values to the bit; read-only.
+
+    For an integer seed the array is a function of (seed, n, m) alone and is kept in a memo of
+    :data:`NORMALS_CACHE` entries: the episodes of one seed draw their candidates at the same
+    candidate seeds step by step (every pose-optimising method and both variants), and the
+    normals were a tenth of a draw. A Generator is drawn from as is (no memo)."""
+    if isinstance(rng, (int, np.integer)) and not isinstance(rng, bool):
+        return _normals(int(rng), int(n), int(m))
+    return draw_rng(rng).standard_normal((n, m))
+
 _FAST_DLS: dict = {}
 
 

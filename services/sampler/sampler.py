@@ -29,7 +29,7 @@ from numba import njit
 
 from services.domain.errors import DarcValueError, check_array
 from services.domain.robot import NTHETA, FetchModel, wrap_angle, wrap_scalar
-from services.domain.candidates import CandidateSet, draw_rng
+from services.domain.candidates import CandidateSet, seeded_normals
 from services.domain.fastfk import FastDLS, FastFK, _fk
 from services.sampler.collision import SelfCollision
 from services.sampler.cvae import CVAE, load_model
@@ -290,14 +290,19 @@ class CVAESampler:
 
     # ------------------------------------------------------------------ main
     def decode(self, theta0: np.ndarray, s: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-        """Raw CVAE samples (n, 8) for condition (s, theta0); continuous joints unwrapped
-        back next to ``theta0``."""
+        """Raw CVAE samples (n, 8) for condition (s, theta0) from n latent draws of ``rng``;
+        continuous joints unwrapped back next to ``theta0``."""
+        return self.decode_latent(theta0, s, rng.standard_normal((n, self.net.latent)))
+
+    def decode_latent(self, theta0: np.ndarray, s: np.ndarray, xi: np.ndarray) -> np.ndarray:
+        """:meth:`decode` of the latent draws xi (n, latent)."""
         theta0 = np.ascontiguousarray(theta0, dtype=np.float64)
         offset, th0w = np.empty(NTHETA), np.empty(NTHETA)
         _unwrap_offset(theta0, self._cont, offset, th0w)
         if self._np_decoder is not None:
-            return self._np_decoder(rng.standard_normal((n, self.net.latent)), s, th0w) + offset
-        xi = rng.standard_normal((n, self.net.latent)).astype(np.float32)
+            return self._np_decoder(xi, s, th0w) + offset
+        n = len(xi)
+        xi = xi.astype(np.float32)
         prev = torch.get_num_threads()
         torch.set_num_threads(1)
         try:
@@ -316,13 +321,13 @@ class CVAESampler:
         ``rng`` : a Generator, an int seed (reproducible draw, as the sampler service passes
         a request's ``seed``) or None. ``K=None`` uses the constructor's ``k``."""
         theta0, K = self._check(theta0, K)
-        rng = draw_rng(rng)  # a Generator is used as is; an int seed or None makes one
         if s_target is None:
             s = self._pose(theta0)
         else:
             s = check_array("s_target", s_target, (6,))
         self._check_pose(s, float(theta0[0]))
-        cand = self.decode(theta0, s, self.n_samples, rng)
+        # the latent draws: a Generator's as is; an int seed's from the memo (the same values)
+        cand = self.decode_latent(theta0, s, seeded_normals(rng, self.n_samples, self.net.latent))
         if self.engine == "numpy":
             cand, err, score, n_lim = self._filter(cand, s, theta0)
         else:
