@@ -210,3 +210,33 @@ def test_darc_worker_alias_and_scheduler_equal_local(tmp_path):
             except subprocess.TimeoutExpired:
                 os.killpg(p.pid, signal.SIGKILL)
                 p.wait()
+
+
+def test_single_thread_limits_the_blas_numpy_loaded_already():
+    """``single_thread()`` in a process that loaded numpy's OpenBLAS with its default pool (no
+    thread variable set, more than one core) leaves it one thread, and the decoder then gives
+    the bits of a process started with one thread (the grid's workers and the services)."""
+    code = (
+        "import numpy as np, threadpoolctl\n"
+        "def blas(): return max(i['num_threads'] for i in threadpoolctl.threadpool_info() if i['user_api'] == 'blas')\n"
+        "before = blas()\n"
+        "from experiments.episodes import single_thread\n"
+        "single_thread()\n"
+        "from services.domain.robot import FetchModel\n"
+        "from services.sampler.sampler import CVAESampler\n"
+        "s = CVAESampler(fetch_model=FetchModel())\n"
+        "th = np.array([0.1, 0.3, 1.2, 0.1, -1.5, 0.2, 1.0, 0.3])\n"
+        "out = s._np_decoder(np.random.default_rng(1).standard_normal((100, s.net.latent)), s._pose(th), th)\n"
+        "print(before, blas(), out.tobytes().hex())\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    runs = {}
+    for name, extra in (("default", {}), ("one", {"OPENBLAS_NUM_THREADS": "1"})):
+        res = subprocess.run([sys.executable, "-c", code], env={**env, **extra, "PYTHONPATH": root}, cwd=root,
+                             capture_output=True, text=True, timeout=300, check=True)
+        runs[name] = res.stdout.split()
+    if len(os.sched_getaffinity(0)) < 2:
+        pytest.skip("one core: OpenBLAS starts with one thread anyway")
+    assert int(runs["default"][0]) > 1 and runs["default"][1] == "1"  # it had a pool and now has one thread
+    assert runs["one"][0] == runs["one"][1] == "1"
+    assert runs["default"][2] == runs["one"][2]

@@ -62,7 +62,6 @@ def draw_rng(rng: int | np.random.Generator | None) -> np.random.Generator:
     return g
 
 
-
 NORMALS_CACHE = 1024
 """Entries of :func:`seeded_normals`'s memo: more than the draws of one episode (500 steps), so
 the episodes of a bundle that draw at the same seeds find them (16 MB at 100 x 20)."""
@@ -85,6 +84,7 @@ def seeded_normals(rng: int | np.random.Generator | None, n: int, m: int) -> np.
     if isinstance(rng, (int, np.integer)) and not isinstance(rng, bool):
         return _normals(int(rng), int(n), int(m))
     return draw_rng(rng).standard_normal((n, m))
+
 
 _FAST_DLS: dict = {}
 
