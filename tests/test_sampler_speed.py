@@ -17,7 +17,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from services.domain.candidates import CandidateSet, dls_refine
-from services.domain.fastfk import FastFK, _fk, chain
+from services.domain.fastfk import FastFK, _fk, chain, ee_pose
 from services.domain.robot import NTHETA, FetchModel, wrap_angle
 from services.domain.scenario import THETA_GIVEN
 from services.sampler.collision import BROAD_MARGIN, SelfCollision, ThetaToQ
@@ -287,14 +287,7 @@ def _fk_full_products(theta, Rs, ps, ax, Ree, pee, out):  # pragma: no cover - c
             for i in range(3):
                 for j in range(3):
                     R[i, j] = T[i, 0] * A[0, j] + T[i, 1] * A[1, j] + T[i, 2] * A[2, j]
-        for i in range(3):
-            out[n, i] = p[i] + R[i, 0] * pee[0] + R[i, 1] * pee[1] + R[i, 2] * pee[2]
-        for i in range(3):
-            for j in range(3):
-                T[i, j] = R[i, 0] * Ree[0, j] + R[i, 1] * Ree[1, j] + R[i, 2] * Ree[2, j]
-        out[n, 3] = math.atan2(T[2, 1], T[2, 2])
-        out[n, 4] = math.atan2(-T[2, 0], math.hypot(T[0, 0], T[1, 0]))
-        out[n, 5] = math.atan2(T[1, 0], T[0, 0])
+        ee_pose(R, p, Ree, pee, T, out[n])  # the end-effector part is shared
 
 
 @pytest.mark.parametrize("placements", ["ours", "rotated"])

@@ -61,6 +61,20 @@ def _identity_rotations(Rs):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
+def ee_pose(R, p, Ree, pee, T, s):  # pragma: no cover - compiled
+    """s (6,) = [x, y, z, roll, pitch, yaw] of the end effector from the last joint's world frame
+    (R (3, 3), p (3,)) and the frame's placement in it (Ree, pee); T (3, 3) is work space."""
+    for i in range(3):
+        s[i] = p[i] + R[i, 0] * pee[0] + R[i, 1] * pee[1] + R[i, 2] * pee[2]
+    for i in range(3):
+        for j in range(3):
+            T[i, j] = R[i, 0] * Ree[0, j] + R[i, 1] * Ree[1, j] + R[i, 2] * Ree[2, j]
+    s[3] = math.atan2(T[2, 1], T[2, 2])
+    s[4] = math.atan2(-T[2, 0], math.hypot(T[0, 0], T[1, 0]))
+    s[5] = math.atan2(T[1, 0], T[0, 0])
+
+
+@njit(cache=True, nogil=True)
 def _fk(theta, Rs, ps, ax, Ree, pee, out):  # pragma: no cover - compiled
     """s (N, 6) of theta (N, 8) into out. Per joint: ``p += R p_k``, ``T = R R_k`` (``T = R`` when
     R_k is the identity, as every joint of our URDF), then R = T Rot(axis, q) with only the two
@@ -92,14 +106,7 @@ def _fk(theta, Rs, ps, ax, Ree, pee, out):  # pragma: no cover - compiled
                 R[i, a] = T[i, a]
                 R[i, b] = tb * c + td * s
                 R[i, d] = tb * (-s) + td * c
-        for i in range(3):
-            out[n, i] = p[i] + R[i, 0] * pee[0] + R[i, 1] * pee[1] + R[i, 2] * pee[2]
-        for i in range(3):
-            for j in range(3):
-                T[i, j] = R[i, 0] * Ree[0, j] + R[i, 1] * Ree[1, j] + R[i, 2] * Ree[2, j]
-        out[n, 3] = math.atan2(T[2, 1], T[2, 2])
-        out[n, 4] = math.atan2(-T[2, 0], math.hypot(T[0, 0], T[1, 0]))
-        out[n, 5] = math.atan2(T[1, 0], T[0, 0])
+        ee_pose(R, p, Ree, pee, T, out[n])
 
 
 class FastFK:
