@@ -9,11 +9,13 @@ import threading
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from services.domain.candidates import CandidateSet
 from services.domain.robot import FetchModel
 from services.domain.scenario import THETA_GIVEN
-from services.planner.control import ControlStep, SourceHealth, window_from_forecast
+from services.planner.control import ControlStep, SourceHealth, window_from_forecast, window_from_poses
 from services.planner.core import Planner, PlannerConfig
 from services.planner.pool import plan_reply
 from services.planner.prefetch import CandidatePrefetch
@@ -263,3 +265,14 @@ def test_publish_then_speculate_equals_drawing_at_state_time(model):
 def test_unknown_health_source_names_the_choices():
     with pytest.raises(ValueError, match=r"source: expected one of \['predictor', 'sampler'\] but found 'lidar'"):
         SourceHealth().report("lidar", "gone")
+
+
+@given(n=st.integers(1, 10), H=st.integers(1, 12), as_list=st.booleans(), seed=st.integers(0, 2**16))
+def test_window_from_poses_is_the_observed_pose_then_the_held_forecast(n, H, as_list, seed):
+    """[r(k), r~(k+1..k+H)]: the forecast's first H poses, the last one held past its end; the
+    definition with np.minimum and vstack, to the value and the dtype, lists accepted."""
+    rng = np.random.default_rng(seed)
+    observed, poses = rng.normal(size=6), rng.normal(size=(n, 6))
+    ref = np.vstack([observed[None], poses[np.minimum(np.arange(H), n - 1)]])
+    got = window_from_poses(observed.tolist() if as_list else observed, poses.tolist() if as_list else poses, H)
+    assert got.dtype == ref.dtype and np.array_equal(got, ref)

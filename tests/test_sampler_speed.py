@@ -347,6 +347,25 @@ def test_integrate_equals_the_statement_it_replaced(fm):
     assert np.array_equal(fm.saturate(U), np.vstack([fm.saturate(u) for u in U]))
 
 
+def test_clip_theta_of_one_configuration_equals_np_clip(fm):
+    """``clip_theta`` of one (8,) configuration takes a compiled pass; it equals np.clip on the
+    bounded joints (the statement it replaces, which the batch path still runs) to the bit, with
+    joints inside, exactly at and past their limits and NaN, and leaves the continuous ones."""
+    rng = np.random.default_rng(9)
+    lim = fm.limits
+    b = ~lim.continuous
+    span = np.where(b, lim.upper - lim.lower, 2 * np.pi)
+    th = rng.uniform(np.where(b, lim.lower, -np.pi) - 0.3 * span, np.where(b, lim.upper, np.pi) + 0.3 * span, (3000, NTHETA))
+    at = rng.random(th.shape) < 0.1
+    th[at] = np.where(rng.random(th.shape) < 0.5, lim.lower, lim.upper)[at]
+    th[rng.random(th.shape) < 0.01] = np.nan
+    ref = th.copy()
+    ref[:, b] = np.clip(ref[:, b], lim.lower[b], lim.upper[b])
+    got = np.array([fm.clip_theta(t) for t in th])
+    assert np.array_equal(got.view(np.int64), ref.view(np.int64))
+    assert np.array_equal(fm.clip_theta(th).view(np.int64), ref.view(np.int64))
+
+
 def test_draw_rng_gives_default_rngs_stream_in_every_thread():
     """The sampler's seeded draw restores a cached PCG64 state: the same numbers as
     ``np.random.default_rng(seed)``, also when two threads draw for different seeds at once."""

@@ -87,6 +87,17 @@ def _wrapped_delta_1d(theta, ref, cont, out):  # pragma: no cover - compiled
         out[i] = wrap_scalar(d) if cont[i] else d
 
 
+@njit(cache=True, nogil=True)
+def _clip_bounded_1d(th, bounded, lo, hi):  # pragma: no cover - compiled
+    """th (8,) float64 in place: each bounded joint i clipped to [lo[i], hi[i]] with the comparisons
+    of numpy's clip ufunc (NaN kept, then ``x > lo ? x : lo``, then ``x < hi ? x : hi``)."""
+    for i in range(th.shape[0]):
+        x = th[i]
+        if bounded[i] and x == x:
+            x = x if x > lo[i] else lo[i]
+            th[i] = x if x < hi[i] else hi[i]
+
+
 def wrap_angle(a):
     """Wrap angles to (-pi, pi]. Works on scalars and arrays.
 
@@ -197,6 +208,7 @@ class FetchModel:
         self.data = m.createData()
         b = ~continuous  # clip_theta's bounded joints and their limits, taken once
         self._bounded, self._lo_b, self._hi_b = b, lower[b], upper[b]
+        self._lo_full, self._hi_full = np.ascontiguousarray(lower, dtype=float), np.ascontiguousarray(upper, dtype=float)
         self._neg_u_max = -self.limits.u_max
 
     # ------------------------------------------------------------------ helpers
@@ -337,6 +349,9 @@ class FetchModel:
 
     def _clip_bounded(self, th: np.ndarray) -> np.ndarray:
         """:meth:`clip_theta` in place on ``th`` (float64, ..., 8), which it returns."""
+        if th.shape == (NTHETA,):  # one configuration (the plant's every step): one compiled pass
+            _clip_bounded_1d(th, self._bounded, self._lo_full, self._hi_full)
+            return th
         b = self._bounded
         th[..., b] = _clip(th[..., b], self._lo_b, self._hi_b)
         return th

@@ -27,9 +27,14 @@ log = logging.getLogger(__name__)
 
 def window_from_poses(observed: np.ndarray, poses: np.ndarray, H: int) -> np.ndarray:
     """[r(k), r(k+1..k+H)] : (H+1, 6) from the observed pose (6,) and forecast poses (n, 6);
-    past the last forecast pose the last pose is held."""
-    idx = np.minimum(np.arange(H), len(poses) - 1)
-    return np.vstack([np.asarray(observed)[None], poses[idx]])
+    past the last forecast pose the last pose is held. Copies only (every step builds one)."""
+    observed, poses = np.asarray(observed), np.asarray(poses)
+    n = min(H, len(poses))
+    out = np.empty((H + 1,) + poses.shape[1:], dtype=np.result_type(observed, poses))
+    out[0] = observed
+    out[1:n + 1] = poses[:n]
+    out[n + 1:] = poses[-1]
+    return out
 
 
 def window_from_forecast(fc: dict, H: int) -> np.ndarray:
