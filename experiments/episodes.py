@@ -160,9 +160,6 @@ def path_key(spec: dict) -> tuple:
     return (spec["scenario"], spec["predictor"], float(spec["eta"]), int(spec["seed"]), int(spec["steps"]))
 
 
-_ONE_THREAD = False
-
-
 def single_thread() -> None:
     """One BLAS / torch thread in this process (an experiment worker runs one episode per core).
 
@@ -170,14 +167,12 @@ def single_thread() -> None:
     read from the environment only when it loads, and this module imports numpy. It matters for
     the results, not only the speed: OpenBLAS's threaded float32 GEMM rounds the CVAE decoder's
     100 rows differently from its one-thread GEMM (services/runtime/affinity.py), and the grid's
-    Dask workers, ``darc`` and the services all compute with one thread."""
-    global _ONE_THREAD
+    Dask workers, ``darc`` and the services all compute with one thread. Each call limits every
+    pool loaded by then (about 1 ms), so a BLAS loaded after an earlier call is caught too."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")  # processes started from this one
-    if not _ONE_THREAD:
-        from threadpoolctl import threadpool_limits
+    from threadpoolctl import threadpool_limits
 
-        threadpool_limits(1)  # not a context: the limit stays for the process's life
-        _ONE_THREAD = True
+    threadpool_limits(1)  # not a context: the limit stays for the process's life
     try:
         import torch
 

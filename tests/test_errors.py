@@ -7,7 +7,7 @@ import re
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from services.domain.errors import DarcValueError, check_array
@@ -15,11 +15,16 @@ from services.domain.errors import DarcValueError, check_array
 dims = st.lists(st.integers(0, 4), min_size=0, max_size=3)
 
 
+@settings(deadline=None)
 @given(found=dims, expected=dims, free=st.lists(st.booleans(), min_size=3, max_size=3),
-       as_list=st.booleans())
-def test_accepts_exactly_the_expected_shape(found, expected, free, as_list):
+       kind=st.sampled_from(["tuple", "list", "ndarray"]))
+def test_accepts_exactly_the_expected_shape(found, expected, free, kind):
     shape = [None if f else e for e, f in zip(expected, free)]
-    shape = shape if as_list else tuple(shape)
+    if kind == "ndarray":  # an array of axis lengths (no free axis)
+        shape = [e if e is not None else 0 for e in shape]
+        shape = np.array(shape, dtype=np.int64)
+    elif kind == "tuple":
+        shape = tuple(shape)
     value = np.arange(int(np.prod(found)), dtype=np.int64).reshape(found)
     fits = len(found) == len(shape) and all(e is None or e == f for e, f in zip(shape, found))
     if fits:

@@ -228,6 +228,8 @@ def test_single_thread_limits_the_blas_numpy_loaded_already():
         "th = np.array([0.1, 0.3, 1.2, 0.1, -1.5, 0.2, 1.0, 0.3])\n"
         "out = s._np_decoder(np.random.default_rng(1).standard_normal((100, s.net.latent)), s._pose(th), th)\n"
         "print(before, blas(), out.tobytes().hex())\n")
+    if len(os.sched_getaffinity(0)) < 2:
+        pytest.skip("one core: OpenBLAS starts with one thread anyway")
     env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     runs = {}
@@ -235,8 +237,6 @@ def test_single_thread_limits_the_blas_numpy_loaded_already():
         res = subprocess.run([sys.executable, "-c", code], env={**env, **extra, "PYTHONPATH": root}, cwd=root,
                              capture_output=True, text=True, timeout=300, check=True)
         runs[name] = res.stdout.split()
-    if len(os.sched_getaffinity(0)) < 2:
-        pytest.skip("one core: OpenBLAS starts with one thread anyway")
     assert int(runs["default"][0]) > 1 and runs["default"][1] == "1"  # it had a pool and now has one thread
     assert runs["one"][0] == runs["one"][1] == "1"
     assert runs["default"][2] == runs["one"][2]

@@ -32,7 +32,8 @@ def check_array(
         raise DarcValueError(f"{name}: expected a numeric array but found {type(value).__name__} ({exc})") from None
     found = arr.shape
     # a fully given tuple that matches (the hot paths' case) is equal as a tuple
-    ok = found == shape or (len(found) == len(shape) and all(e is None or e == f for e, f in zip(shape, found)))
+    ok = (type(shape) is tuple and found == shape) or (
+        len(found) == len(shape) and all(e is None or e == f for e, f in zip(shape, found)))
     if not ok:
         exp = tuple(shape)
         pretty = "(" + ", ".join("N" if e is None else str(e) for e in exp) + (",)" if len(exp) == 1 else ")")

@@ -128,16 +128,16 @@ def _fk_jac_one(th, Rs, ps, ax, Ree, pee, s, J):  # pragma: no cover - compiled
     """s (6,) and the Euler-rate Jacobian J (6, 8) of one configuration (geometric Jacobian
     of the serial chain, then E(rpy)^-1 on the angular rows)."""
     nj = Rs.shape[0]
-    _fk_jac_into(th, Rs, ps, ax, Ree, pee, _identity_rotations(Rs), True, s, J, np.empty((3, 3)), np.empty(3),
-                 np.empty((nj, 3)), np.empty((nj, 3)), np.empty((3, 3)), np.empty(3))
+    _fk_jac_into(th, Rs, ps, ax, Ree, pee, True, s, J, np.empty((3, 3)), np.empty(3), np.empty((nj, 3)),
+                 np.empty((nj, 3)), np.empty((3, 3)), np.empty(3))
 
 
 @njit(cache=True, nogil=True)
-def _fk_jac_into(th, Rs, ps, ax, Ree, pee, ident, with_jac, s, J, R, p, axes, orig, T, pe):  # pragma: no cover - compiled
+def _fk_jac_into(th, Rs, ps, ax, Ree, pee, with_jac, s, J, R, p, axes, orig, T, pe):  # pragma: no cover - compiled
     """:func:`_fk_jac_one` on work arrays the caller owns: R (3, 3), p (3,), axes (8, 3),
-    orig (8, 3), T (3, 3), pe (3,) (a loop of calls allocates nothing). ident (8,):
-    :func:`_identity_rotations` of Rs (``T = R`` where R_k is the identity, the product's value);
-    with_jac False: s only, J left as it was."""
+    orig (8, 3), T (3, 3), pe (3,) (a loop of calls allocates nothing); with_jac False: s only,
+    J left as it was. The full ``T = R R_k`` products stay: dropping their exact 0 and 1 factors,
+    as :func:`_fk` does, flips the sign of exact zeros, which here reaches J through sin(+-pi)."""
     nj = Rs.shape[0]
     for i in range(3):
         p[i] = 0.0
@@ -148,7 +148,7 @@ def _fk_jac_into(th, Rs, ps, ax, Ree, pee, ident, with_jac, s, J, R, p, axes, or
             p[i] += R[i, 0] * ps[k, 0] + R[i, 1] * ps[k, 1] + R[i, 2] * ps[k, 2]
         for i in range(3):
             for j in range(3):
-                T[i, j] = R[i, j] if ident[k] else R[i, 0] * Rs[k, 0, j] + R[i, 1] * Rs[k, 1, j] + R[i, 2] * Rs[k, 2, j]
+                T[i, j] = R[i, 0] * Rs[k, 0, j] + R[i, 1] * Rs[k, 1, j] + R[i, 2] * Rs[k, 2, j]
         a = ax[k]
         for i in range(3):
             axes[k, i] = T[i, a]
@@ -198,10 +198,9 @@ def _dls(theta, target, iters, lam2, Rs, ps, ax, Ree, pee, err_out):  # pragma: 
     A = np.empty((6, 7))
     e = np.empty(6)
     R, p, axes, orig, T, pe = np.empty((3, 3)), np.empty(3), np.empty((nj, 3)), np.empty((nj, 3)), np.empty((3, 3)), np.empty(3)
-    ident = _identity_rotations(Rs)
     for n in range(N):
         for it in range(iters + 1):  # the last pass needs the pose error only, not J
-            _fk_jac_into(theta[n], Rs, ps, ax, Ree, pee, ident, it < iters, s, J, R, p, axes, orig, T, pe)
+            _fk_jac_into(theta[n], Rs, ps, ax, Ree, pee, it < iters, s, J, R, p, axes, orig, T, pe)
             for i in range(6):
                 e[i] = target[i] - s[i]
             for i in range(3, 6):
