@@ -129,13 +129,13 @@ def _fk_jac_one(th, Rs, ps, ax, Ree, pee, s, J):  # pragma: no cover - compiled
     of the serial chain, then E(rpy)^-1 on the angular rows)."""
     nj = Rs.shape[0]
     _fk_jac_into(th, Rs, ps, ax, Ree, pee, True, s, J, np.empty((3, 3)), np.empty(3), np.empty((nj, 3)),
-                 np.empty((nj, 3)), np.empty((3, 3)), np.empty(3))
+                 np.empty((nj, 3)), np.empty((3, 3)))
 
 
 @njit(cache=True, nogil=True)
-def _fk_jac_into(th, Rs, ps, ax, Ree, pee, with_jac, s, J, R, p, axes, orig, T, pe):  # pragma: no cover - compiled
+def _fk_jac_into(th, Rs, ps, ax, Ree, pee, with_jac, s, J, R, p, axes, orig, T):  # pragma: no cover - compiled
     """:func:`_fk_jac_one` on work arrays the caller owns: R (3, 3), p (3,), axes (8, 3),
-    orig (8, 3), T (3, 3), pe (3,) (a loop of calls allocates nothing); with_jac False: s only,
+    orig (8, 3), T (3, 3) (a loop of calls allocates nothing); with_jac False: s only,
     J left as it was. The full ``T = R R_k`` products stay: dropping their exact 0 and 1 factors,
     as :func:`_fk` does, flips the sign of exact zeros, which here reaches J through sin(+-pi)."""
     nj = Rs.shape[0]
@@ -160,21 +160,13 @@ def _fk_jac_into(th, Rs, ps, ax, Ree, pee, with_jac, s, J, R, p, axes, orig, T, 
             R[i, a] = T[i, a]
             R[i, b] = c * tb + sn * td
             R[i, d] = -sn * tb + c * td
-    for i in range(3):
-        pe[i] = p[i] + R[i, 0] * pee[0] + R[i, 1] * pee[1] + R[i, 2] * pee[2]
-    for i in range(3):
-        for j in range(3):
-            T[i, j] = R[i, 0] * Ree[0, j] + R[i, 1] * Ree[1, j] + R[i, 2] * Ree[2, j]
-    roll = math.atan2(T[2, 1], T[2, 2])
-    pitch = math.atan2(-T[2, 0], math.hypot(T[0, 0], T[1, 0]))
-    yaw = math.atan2(T[1, 0], T[0, 0])
-    s[0], s[1], s[2], s[3], s[4], s[5] = pe[0], pe[1], pe[2], roll, pitch, yaw
+    ee_pose(R, p, Ree, pee, T, s)
     if not with_jac:
         return
-    cp, sp, cy, sy = math.cos(pitch), math.sin(pitch), math.cos(yaw), math.sin(yaw)
+    cp, sp, cy, sy = math.cos(s[4]), math.sin(s[4]), math.cos(s[5]), math.sin(s[5])
     for k in range(nj):
         w0, w1, w2 = axes[k, 0], axes[k, 1], axes[k, 2]
-        r0, r1, r2 = pe[0] - orig[k, 0], pe[1] - orig[k, 1], pe[2] - orig[k, 2]
+        r0, r1, r2 = s[0] - orig[k, 0], s[1] - orig[k, 1], s[2] - orig[k, 2]
         J[0, k] = w1 * r2 - w2 * r1
         J[1, k] = w2 * r0 - w0 * r2
         J[2, k] = w0 * r1 - w1 * r0
@@ -197,10 +189,10 @@ def _dls(theta, target, iters, lam2, Rs, ps, ax, Ree, pee, err_out):  # pragma: 
     J = np.empty((6, nj))
     A = np.empty((6, 7))
     e = np.empty(6)
-    R, p, axes, orig, T, pe = np.empty((3, 3)), np.empty(3), np.empty((nj, 3)), np.empty((nj, 3)), np.empty((3, 3)), np.empty(3)
+    R, p, axes, orig, T = np.empty((3, 3)), np.empty(3), np.empty((nj, 3)), np.empty((nj, 3)), np.empty((3, 3))
     for n in range(N):
         for it in range(iters + 1):  # the last pass needs the pose error only, not J
-            _fk_jac_into(theta[n], Rs, ps, ax, Ree, pee, it < iters, s, J, R, p, axes, orig, T, pe)
+            _fk_jac_into(theta[n], Rs, ps, ax, Ree, pee, it < iters, s, J, R, p, axes, orig, T)
             for i in range(6):
                 e[i] = target[i] - s[i]
             for i in range(3, 6):

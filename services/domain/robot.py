@@ -88,7 +88,7 @@ def _wrapped_delta_1d(theta, ref, cont, out):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def _clip_bounded_1d(th, bounded, lo, hi):  # pragma: no cover - compiled
+def clip_bounded_1d(th, bounded, lo, hi):  # pragma: no cover - compiled
     """th (8,) float64 in place: each bounded joint i clipped to [lo[i], hi[i]] with the comparisons
     of numpy's clip ufunc (NaN kept, then ``x > lo ? x : lo``, then ``x < hi ? x : hi``)."""
     for i in range(th.shape[0]):
@@ -208,7 +208,6 @@ class FetchModel:
         self.data = m.createData()
         b = ~continuous  # clip_theta's bounded joints and their limits, taken once
         self._bounded, self._lo_b, self._hi_b = b, lower[b], upper[b]
-        self._lo_full, self._hi_full = np.ascontiguousarray(lower, dtype=float), np.ascontiguousarray(upper, dtype=float)
         self._neg_u_max = -self.limits.u_max
 
     # ------------------------------------------------------------------ helpers
@@ -350,7 +349,7 @@ class FetchModel:
     def _clip_bounded(self, th: np.ndarray) -> np.ndarray:
         """:meth:`clip_theta` in place on ``th`` (float64, ..., 8), which it returns."""
         if th.shape == (NTHETA,):  # one configuration (the plant's every step): one compiled pass
-            _clip_bounded_1d(th, self._bounded, self._lo_full, self._hi_full)
+            clip_bounded_1d(th, self._bounded, self.limits.lower, self.limits.upper)
             return th
         b = self._bounded
         th[..., b] = _clip(th[..., b], self._lo_b, self._hi_b)

@@ -416,7 +416,8 @@ class Planner:
         # the mean drift per step a forecast window holds (drift 'mean'); the nominal one has none
         self._window_drift = (self.dist_true.D @ self.dist_true.alpha)[:2] if config.drift == "mean" else None
         self._fused = FusedEvaluator(self.model) if config.evaluator == "compiled" else None
-        self._rho_pow: np.ndarray | None = None  # (H, 1) rho^k of offsets(), on its first call
+        rho = max(0.0, 1.0 - config.dt / config.tau) if config.spread else 0.0
+        self._rho_pow = rho ** np.arange(config.H)[:, None]  # (H, 1) rho^k of offsets()
         self.step = 0
         self.target: np.ndarray | None = None  # theta_bar* of the transition under way (carry_over)
         self.last: tuple | None = None  # (step, theta0, base_xy, u clipped) of the last stateful plan (lag_gain)
@@ -611,9 +612,6 @@ class Planner:
         (``spread``) ``rho^k u_bar`` with ``rho = 1 - dt / tau`` (none after step 0 otherwise)."""
         cfg = self.config
         off = np.zeros((cfg.H, NU))
-        if self._rho_pow is None:
-            rho = max(0.0, 1.0 - cfg.dt / cfg.tau) if cfg.spread else 0.0
-            self._rho_pow = rho ** np.arange(cfg.H)[:, None]
         off[:, 1:] = u_bar[None] * self._rho_pow
         return off
 

@@ -28,7 +28,7 @@ import torch
 from numba import njit
 
 from services.domain.errors import DarcValueError, check_array
-from services.domain.robot import NTHETA, FetchModel, wrap_angle, wrap_scalar
+from services.domain.robot import NTHETA, FetchModel, clip_bounded_1d, wrap_angle, wrap_scalar
 from services.domain.candidates import CandidateSet, seeded_normals
 from services.domain.fastfk import FastDLS, FastFK, _fk
 from services.sampler.collision import SelfCollision
@@ -140,10 +140,7 @@ def _limit_state(theta0, bounded, lo, hi, lo_tol, hi_tol):  # pragma: no cover -
     for i in range(theta0.shape[0]):
         if bounded[i] and (theta0[i] < lo_tol[i] or theta0[i] > hi_tol[i]):
             return i
-    for i in range(theta0.shape[0]):
-        if bounded[i]:
-            x = theta0[i] if theta0[i] > lo[i] else lo[i]
-            theta0[i] = x if x < hi[i] else hi[i]
+    clip_bounded_1d(theta0, bounded, lo, hi)
     return -1
 
 
