@@ -220,6 +220,27 @@ def test_compiled_fk_jacobian_and_dls_equal_pinocchio():
     assert np.max(np.abs(e8)) < 1e-9 < np.max(np.abs(ea))  # it converges, and iterations matter
 
 
+def test_dls_at_the_euler_singularity_returns_nan_rows_instead_of_raising():
+    """A configuration within the limits whose end effector points straight down or up (pitch
+    exactly +-pi/2, where the Euler-rate rows of J are singular, DESIGN decision 2): the compiled
+    DLS gave ZeroDivisionError (numba's Python error model) for the whole batch; now that row
+    comes back NaN, which every caller drops (limits and pose checks are comparisons), and the
+    other rows are those of a batch without it, to the bit."""
+    from services.domain.candidates import dls_refine
+
+    model = FetchModel()
+    singular = np.array([0.0, 0.0, 0.0, 0.0, 0.0, np.pi, np.pi / 2, 1.451431505360273])
+    assert model.within_limits(singular)[0] and abs(abs(model.fk(singular)[4]) - np.pi / 2) < 1e-12
+    t0 = np.array([0.0, 0.2, -0.18, -0.5, -0.68, -0.24, 0.95, 2.1])
+    others = t0 + np.random.default_rng(3).normal(0, 0.08, (4, 8))
+    s_t = model.fk(t0)
+    th, err = dls_refine(model, np.vstack([others[:2], singular, others[2:]]), s_t, iters=3)
+    assert np.isnan(th[2]).all() and np.isnan(err[2]).all()
+    assert not model.within_limits(th[2:3])[0]
+    th_o, err_o = dls_refine(model, others, s_t, iters=3)
+    assert np.array_equal(np.delete(th, 2, axis=0), th_o) and np.array_equal(np.delete(err, 2, axis=0), err_o)
+
+
 @settings(max_examples=60, deadline=None)
 @given(st.lists(st.floats(-3.0, 3.0), min_size=8, max_size=8), st.lists(st.integers(-3, 3), min_size=8, max_size=8))
 def test_wrapped_delta_ignores_whole_turns_of_continuous_joints_only(model, d, turns):

@@ -132,7 +132,7 @@ def _fk_jac_one(th, Rs, ps, ax, Ree, pee, s, J):  # pragma: no cover - compiled
                  np.empty((nj, 3)), np.empty((3, 3)))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _fk_jac_into(th, Rs, ps, ax, Ree, pee, with_jac, s, J, R, p, axes, orig, T):  # pragma: no cover - compiled
     """:func:`_fk_jac_one` on work arrays the caller owns: R (3, 3), p (3,), axes (8, 3),
     orig (8, 3), T (3, 3) (a loop of calls allocates nothing); with_jac False: s only,
@@ -182,7 +182,7 @@ def _wrap(a):  # pragma: no cover - compiled
     return math.pi if w == -math.pi else w
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _dls(theta, target, iters, lam2, Rs, ps, ax, Ree, pee, err_out):  # pragma: no cover - compiled
     N, nj = theta.shape
     s = np.empty(6)
