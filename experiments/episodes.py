@@ -182,21 +182,46 @@ def single_thread() -> None:
         pass
 
 
+#: Methods that plan exactly as another one whenever the planner's alpha is zero (drift 'mean').
+HU_TWINS = {"NPO-NHU": "NPO-HU"}
+
+
+def twin_spec(spec: dict) -> dict:
+    """The spec whose episode is this one's, step for step: ``spec`` itself, except NPO-NHU
+    under drift 'mean' (the P experiments), which is NPO-HU's.
+
+    There the planner's alpha is zero with human uncertainty as without, the candidate set is
+    theta0 alone, and Sigma enters J* only, which a set of one does not compare: u*(k) of
+    Theorem 1, the QP's minimiser (its variance term is a constant) and the transition do not
+    depend on Sigma. The two are one controller (the report has shown identical episodes; a
+    test runs both)."""
+    twin = HU_TWINS.get(spec["method"])
+    return spec if twin is None or spec["drift"] != "mean" else {**spec, "method": twin}
+
+
 def run_bundle(specs: list[dict]) -> list[dict]:
     """:func:`run_local` of each spec, in order, one forecast memo per human path (:func:`path_key`).
 
     The unit of work of the experiment grid: a Dask task (experiments/table3/run.py) runs one
     bundle of the episodes that share a human path, so the LSTM runs once per step of that path
-    instead of once per episode. Results are exactly those of separate :func:`run_local` calls.
+    instead of once per episode. An episode whose :func:`twin_spec` (with the same traces kept)
+    has run in the bundle is not run again: its result is a copy of the twin's, ``wall_s``
+    included. Results are exactly those of separate :func:`run_local` calls but for that wall time.
     """
     single_thread()
     memos: dict = {}
+    done: dict = {}
     out = []
     for spec in specs:
+        key = (json.dumps(twin_spec(spec), sort_keys=True), keeps_costs(spec), keeps_paths(spec))
+        if key in done:
+            out.append(dict(done[key]))
+            continue
         fc = None
         if spec["predictor"] != "nominal":
             fc = memos.get(path_key(spec)) or memos.setdefault(path_key(spec), ForecastMemo(spec["predictor"]))
         out.append(run_local(spec, forecasts=fc))
+        done[key] = out[-1]
     return out
 
 

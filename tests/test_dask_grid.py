@@ -41,6 +41,24 @@ def test_bundle_shares_forecasts_and_equals_separate_episodes():
     assert memo.hits == 3 * 20 and len(memo.memo) == 20  # one LSTM pass per step of the path
 
 
+@pytest.mark.parametrize("variant", ["paper", "darc"])
+def test_bundle_runs_npo_nhu_once_where_it_is_npo_hu(variant):
+    """Under drift 'mean' (P) NPO-NHU is NPO-HU's controller (experiments.episodes.twin_spec):
+    the bundle copies the twin's result, which equals NPO-NHU's own episode in every computed
+    field; under drift 'add' (N) the two differ and both run. Seed 12 at q 1500, eta 0.3: both
+    keep the same traces (per-step costs, no paths)."""
+    from experiments.episodes import twin_spec
+
+    hu, nhu = (make_spec("B", "lstm", m, 4, 1500.0, 0.3, 12, 40, variant=variant) for m in ("NPO-HU", "NPO-NHU"))
+    a, b = run_bundle([hu, nhu])
+    assert twin_spec(nhu) == hu and b["wall_s"] == a["wall_s"]  # copied, not run again
+    assert computed([b]) == computed([run_local(nhu)])
+    hu_n, nhu_n = (make_spec("B", "nominal", m, 8, 1500.0, 0.3, 12, 40, variant=variant) for m in ("NPO-HU", "NPO-NHU"))
+    assert twin_spec(nhu_n) == nhu_n
+    c, d = run_bundle([hu_n, nhu_n])
+    assert computed([d]) == computed([run_local(nhu_n)]) and d["total_cost"] != c["total_cost"]
+
+
 def test_killed_worker_grid_completes_equal_to_in_process(tmp_path):
     from distributed import LocalCluster
 

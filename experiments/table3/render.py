@@ -445,7 +445,9 @@ def _timing(tm: dict, meta: dict) -> list[str]:
              f"{tm['workers_for_projection']} worker processes (ideal scaling; this run's measured throughput "
              f"was {tm['episodes_per_s']:.2f} episodes/s over the {tm.get('grid_episodes_run', tm['episodes_run'])} "
              f"episodes of the grid run, both variants and Table 4 included). Table 4 adds "
-             f"{tm['projected_full_table4_extra_episodes']} episodes (H = 1, 6 and H = 8 for P / 4 for N).\n")
+             f"{tm['projected_full_table4_extra_episodes']} episodes (H = 1, 6 and H = 8 for P / 4 for N). "
+             "NPO-NHU's P time is NPO-HU's: there the two are one controller, and a bundle runs it once "
+             "(experiments.episodes.twin_spec).\n")
     return L
 
 
