@@ -330,21 +330,76 @@ def test_single_configuration_fk_equals_the_batch_of_one(fm):
     assert np.array_equal(np.array([fm.fk_unchecked(t) for t in th]), batch)
 
 
+def _commands(rng, lim, n: int) -> np.ndarray:
+    """(n, 9) commands inside, exactly at and past +-u_max, with +-0 and a few NaN."""
+    u = rng.uniform(-2, 2, (n, 9)) * lim.u_max
+    at = rng.random(u.shape) < 0.1
+    u[at] = (np.where(rng.random(u.shape) < 0.5, -1.0, 1.0) * lim.u_max)[at]
+    u[rng.random(u.shape) < 0.05] = 0.0
+    u[rng.random(u.shape) < 0.05] = -0.0
+    u[rng.random(u.shape) < 0.01] = np.nan
+    return u
+
+
 def test_integrate_equals_the_statement_it_replaced(fm):
-    """``FetchModel.integrate`` on a copy in place: equal to ``clip_theta(concatenate(...))``
-    with saturating and non-saturating commands and joints driven past their limits."""
+    """``FetchModel.integrate`` of one configuration (compiled, issue 17): equal to
+    ``clip_theta(concatenate(...))`` of the clipped command to the bit, with saturating and
+    non-saturating commands, +-0, NaN, and joints driven past their limits."""
     rng = np.random.default_rng(8)
     lim = fm.limits
-    for _ in range(2000):
+    bits = lambda a: a.view(np.int64)  # noqa: E731
+    for u in _commands(rng, lim, 2000):
         th = _configs(fm, rng, 1)[0]
-        u = rng.uniform(-2, 2, 9) * lim.u_max
         uc = np.clip(u, -lim.u_max, lim.u_max)
         ref = fm.clip_theta(np.concatenate([[th[0] + 0.1 * uc[1]], th[1:] + 0.1 * uc[2:]]))
         got, got_uc = fm.integrate(th, u, 0.1)
-        assert np.array_equal(got, ref) and np.array_equal(got_uc, uc)
-        assert np.array_equal(fm.saturate(u), uc)  # what the plants and the planner's lag memory apply
+        assert np.array_equal(bits(got), bits(ref)) and np.array_equal(bits(got_uc), bits(uc))
+        assert np.array_equal(bits(fm.saturate(u)), bits(uc))  # what the plants and the planner's lag memory apply
     U = rng.uniform(-2, 2, (50, 9)) * lim.u_max
     assert np.array_equal(fm.saturate(U), np.vstack([fm.saturate(u) for u in U]))
+
+
+def test_kinematic_plant_step_equals_eq2_in_numpy(fm):
+    """``KinematicPlant.apply`` (one compiled pass, issue 17) equals the numpy statements it
+    replaced to the bit: ``integrate`` for the joints, ``x + dt v cos(phi)`` and
+    ``y + dt v sin(phi)`` with the heading before the step, saturated = ``(uc != u).any()``,
+    ee = f(theta) moved by the base."""
+    from services.simulator.plant import KinematicPlant
+
+    rng = np.random.default_rng(10)
+    lim = fm.limits
+    plant = KinematicPlant(fm, dt=0.1)
+    th = _configs(fm, rng, 1)[0]
+    st = plant.reset(np.array([0.3, -0.2, th[0]]), th[1:])
+    U = _commands(rng, lim, 400)
+    U[np.isnan(U)] = 0.5 * lim.u_max[np.isnan(U).nonzero()[1]]  # the plant takes finite commands
+    for u in U:
+        x, y, phi = st.base
+        th1, uc = fm.integrate(list(st.theta), u, 0.1)  # a list: integrate's numpy statements
+        base = np.array([x + 0.1 * uc[0] * np.cos(phi), y + 0.1 * uc[0] * np.sin(phi), th1[0]])
+        ee = fm.fk(th1)
+        ee[:2] += base[:2]
+        st = plant.apply(u)
+        for a, b in ((st.base, base), (st.theta, th1), (st.ee, ee)):
+            assert np.array_equal(a.view(np.int64), b.view(np.int64))
+        assert st.saturated == bool((uc != u).any())
+    keep = plant.state().theta.copy()
+    st.theta[:] = 9.0  # a caller writing into a state it was given does not move the plant
+    assert np.array_equal(plant.state().theta, keep)
+
+
+def test_pose_error_of_one_pose_equals_the_batch_path():
+    """``pose_error`` of one (6,) pose (the simulator's every step: compiled) equals its numpy
+    statements, which the batch path runs, to the bit: angles near and at +-pi, whole turns."""
+    from services.domain.cost import pose_error
+
+    rng = np.random.default_rng(11)
+    S = rng.uniform(-4 * np.pi, 4 * np.pi, (3000, 6))
+    R = S + rng.normal(0, 1, S.shape) * (rng.random(S.shape) < 0.7)
+    R[rng.random(S.shape) < 0.1] = np.pi
+    S[rng.random(S.shape) < 0.1] = -np.pi
+    single = np.array([pose_error(a, b) for a, b in zip(S, R)])
+    assert np.array_equal(single.view(np.int64), pose_error(S, R).view(np.int64))
 
 
 def test_clip_theta_of_one_configuration_equals_np_clip(fm):

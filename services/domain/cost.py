@@ -10,9 +10,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from services.domain.errors import DarcValueError, check_array, check_spd
-from services.domain.robot import NPOSE, NU, wrap_angle
+from services.domain.robot import NPOSE, NU, wrap_angle, wrap_scalar
 
 DT = 0.1
 """Control period (s) of the paper."""
@@ -53,8 +54,22 @@ class CostWeights:
         return cls(Q=q * np.eye(NPOSE), R=np.eye(NU), kappa=1.0, w_theta=1.0)
 
 
+@njit(cache=True, nogil=True)
+def _pose_error_1d(s, r, out):  # pragma: no cover - compiled
+    """:func:`pose_error` of s (6,) and r (6,) float64 into out (6,), with its arithmetic."""
+    for i in range(3):
+        out[i] = s[i] - r[i]
+    for i in range(3, 6):
+        out[i] = wrap_scalar(s[i] - r[i])
+
+
 def pose_error(s: np.ndarray, r: np.ndarray) -> np.ndarray:
     """``e = s - r`` with orientation wrapped to (-pi, pi]; (..., 6)."""
+    if (type(s) is np.ndarray and type(r) is np.ndarray and s.shape == r.shape == (NPOSE,)
+            and s.dtype == r.dtype == np.float64):  # one pose (the simulator's every step): compiled
+        out = np.empty(NPOSE)
+        _pose_error_1d(s, r, out)
+        return out
     e = np.asarray(s, dtype=float) - np.asarray(r, dtype=float)
     e[..., 3:] = wrap_angle(e[..., 3:])
     return e

@@ -98,6 +98,40 @@ def clip_bounded_1d(th, bounded, lo, hi):  # pragma: no cover - compiled
             th[i] = x if x < hi[i] else hi[i]
 
 
+@njit(cache=True, nogil=True)
+def integrate_1d(theta, u, dt, u_max, bounded, lo, hi, th_out, uc_out):  # pragma: no cover - compiled
+    """:meth:`FetchModel.integrate` of theta (8,) and u (9,) float64 into th_out (8,) and
+    uc_out (9,), with its arithmetic: u clipped to +-u_max with the clip ufunc's comparisons
+    (NaN kept), ``phi + dt phi_dot`` and ``q + dt q_dot``, then :func:`clip_bounded_1d`.
+    Returns whether any element was clipped (``(uc != u).any()``)."""
+    clipped = False
+    for i in range(u.shape[0]):
+        x = u[i]
+        if x == x:
+            m = u_max[i]
+            x = x if x > -m else -m
+            x = x if x < m else m
+        uc_out[i] = x
+        clipped = clipped or x != u[i]
+    th_out[0] = theta[0] + dt * uc_out[1]
+    for j in range(1, theta.shape[0]):
+        th_out[j] = theta[j] + dt * uc_out[j + 1]
+    clip_bounded_1d(th_out, bounded, lo, hi)
+    return clipped
+
+
+@njit(cache=True, nogil=True)
+def _fill_q(th, q1, th1, q2, th2, q):  # pragma: no cover - compiled
+    """Pinocchio's q (nq,) of one configuration th (8,): the revolute joints' angles, then
+    (cos, sin) of the continuous ones (what :meth:`FetchModel.theta_to_q` writes)."""
+    for i in range(q1.shape[0]):
+        q[q1[i]] = th[th1[i]]
+    for i in range(q2.shape[0]):
+        c = th[th2[i]]
+        q[q2[i]] = math.cos(c)
+        q[q2[i] + 1] = math.sin(c)
+
+
 def wrap_angle(a):
     """Wrap angles to (-pi, pi]. Works on scalars and arrays.
 
@@ -270,10 +304,7 @@ class FetchModel:
         loop and copies (equal bit for bit, tested; the plant calls it every step)."""
         data = data or self.data
         q = np.empty(self.model.nq)
-        q[self._q1] = th[self._th1]
-        c = th[self._th2]
-        q[self._q2] = np.cos(c)
-        q[self._q2s] = np.sin(c)
+        _fill_q(th, self._q1, self._th1, self._q2, self._th2, q)
         pin.framesForwardKinematics(self.model, data, q)
         M = data.oMf[self.ee_frame]
         s = np.empty(6)
@@ -382,6 +413,12 @@ class FetchModel:
         steps with this function and the planner predicts the next configuration with it, so
         the two agree to the bit when the plant follows the command.
         """
+        if (type(theta) is np.ndarray and type(u) is np.ndarray and theta.shape == (NTHETA,) and u.shape == (NU,)
+                and theta.dtype == u.dtype == np.float64):  # one step (the plant's, the planner's): compiled
+            th, uc = np.empty(NTHETA), np.empty(NU)
+            lim = self.limits
+            integrate_1d(theta, u, float(dt), lim.u_max, self._bounded, lim.lower, lim.upper, th, uc)
+            return th, uc
         uc = self.saturate(u)
         th = np.array(theta, dtype=float)
         th[0] += dt * uc[1]

@@ -9,13 +9,15 @@ A plant holds the robot's state, applies velocity commands ``u = [v, phi_dot, q2
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
+from numba import njit
 
 from services.domain.errors import DarcValueError, check_array
-from services.domain.robot import NTHETA, NU, FetchModel
+from services.domain.robot import NTHETA, NU, FetchModel, integrate_1d
 
 log = logging.getLogger(__name__)
 
@@ -40,6 +42,23 @@ class Plant(Protocol):
     def state(self) -> RobotState: ...
 
 
+@njit(cache=True, nogil=True)
+def _kinematic_step(base, arm, u, dt, u_max, bounded, lo, hi, base_out, th_out, uc_out):  # pragma: no cover - compiled
+    """One period of :class:`KinematicPlant` from base (3,) and arm (7,) under u (9,): the
+    joints by :func:`~services.domain.robot.integrate_1d` (FetchModel.integrate), the base by
+    eq. (2), ``x + dt v cos(phi)``, ``y + dt v sin(phi)`` with the heading before the step.
+    Writes base_out (3,), th_out (8,), uc_out (9,); returns whether u was clipped."""
+    th = np.empty(arm.shape[0] + 1)
+    th[0] = base[2]
+    th[1:] = arm
+    clipped = integrate_1d(th, u, dt, u_max, bounded, lo, hi, th_out, uc_out)
+    v = dt * uc_out[0]
+    base_out[0] = base[0] + v * math.cos(base[2])
+    base_out[1] = base[1] + v * math.sin(base[2])
+    base_out[2] = th_out[0]
+    return clipped
+
+
 class KinematicPlant:
     """Base per eq. (2), joints integrated from velocities, limits enforced.
 
@@ -54,6 +73,7 @@ class KinematicPlant:
         self._arm = np.zeros(NTHETA - 1)
         self._saturated = False
         self.saturations = 0
+        self._bounded = np.ascontiguousarray(~model.limits.continuous)
 
     def reset(self, base: np.ndarray, arm: np.ndarray) -> RobotState:
         self._base = check_array("base", base, (3,)).copy()
@@ -70,20 +90,23 @@ class KinematicPlant:
         return th
 
     def state(self) -> RobotState:
-        th = self.theta
-        ee = self.model.fk_unchecked(th)  # th is built here: FetchModel.fk without its checks
+        return self._state(self.theta)
+
+    def _state(self, th: np.ndarray) -> RobotState:
+        """The state at configuration th (8,), a new array the state keeps."""
+        ee = self.model.fk_unchecked(th)  # th is built by the caller: FetchModel.fk without its checks
         ee[:2] += self._base[:2]
         return RobotState(self._base.copy(), th, ee, self._saturated)
 
     def apply(self, u: np.ndarray) -> RobotState:
         u = check_array("u", u, (NU,))
-        th, uc = self.model.integrate(self.theta, u, self.dt)
-        self._saturated = bool((uc != u).any())
+        base, th, uc = np.empty(3), np.empty(NTHETA), np.empty(NU)
+        lim = self.model.limits
+        self._saturated = bool(_kinematic_step(self._base, self._arm, u, float(self.dt), lim.u_max, self._bounded,
+                                               lim.lower, lim.upper, base, th, uc))
         self.saturations += int(self._saturated)
-        x, y, phi = self._base
-        self._base = np.array([x + self.dt * uc[0] * np.cos(phi), y + self.dt * uc[0] * np.sin(phi), th[0]])
-        self._arm = th[1:]
-        return self.state()
+        self._base, self._arm = base, th[1:].copy()
+        return self._state(th)
 
 
 def make_plant(name: str, model: FetchModel, dt: float = 0.1, **options) -> Plant:
