@@ -67,6 +67,34 @@ def test_batched_collision_equals_the_per_row_loop(fm, coll):
     assert coll.colliding(th[0]).shape == (1,)
 
 
+@pytest.mark.parametrize("refine", [True, False])
+def test_refine_batch_equals_the_statements_it_replaced(fm, refine):
+    """The sampler's best-first batch is one compiled call (issue 17): DLS onto s, the limit
+    check and the broad phase of rows ``rows``. It equals FastDLS, ``_within`` and
+    ``SelfCollision.proven_free`` called one after the other, to the bit, on rows that collide
+    and rows that refine off their limits; coal on the rows not proven free gives ``colliding``."""
+    smp = CVAESampler(fetch_model=fm, refine=refine)
+    rng = np.random.default_rng(4)
+    cand = _configs(fm, rng, 400)
+    lim = fm.limits
+    b = ~lim.continuous
+    cand[:50, b] = np.where(rng.random((50, int(b.sum()))) < 0.5, lim.lower[b], lim.upper[b])  # at a limit
+    err = rng.normal(0, 1e-3, (400, 6))
+    rows = rng.permutation(400)[:300]
+    s = fm.fk(cand[7])
+    th, er, ok, proven = smp._refine_batch(cand, err, rows, s)
+    if refine:
+        th_ref, er_ref = smp._dls(cand[rows], s, iters=smp.refine_iters)
+        ok_ref = smp._within(th_ref)
+    else:
+        th_ref, er_ref, ok_ref = cand[rows], err[rows], np.ones(len(rows), dtype=bool)
+    assert np.array_equal(th.view(np.int64), th_ref.view(np.int64)) and np.array_equal(er.view(np.int64), er_ref.view(np.int64))
+    assert np.array_equal(ok, ok_ref) and np.array_equal(proven, smp._collision.proven_free(th_ref))
+    hit = smp._collision.colliding_unproven(th, proven)
+    assert np.array_equal(hit, smp._collision.colliding_reference(th)) and 0.05 < hit.mean() < 0.95
+    assert (not refine) or 0 < np.count_nonzero(~ok) < len(ok)
+
+
 def _min_distance(coll, theta: np.ndarray) -> float:
     """Coal's smallest distance over the checked pairs of one configuration (< 0: penetration)."""
     q = coll.fm.theta_to_q(theta[None])[0]

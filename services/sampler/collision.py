@@ -191,7 +191,7 @@ class SelfCollision:
         for gd in (self.gdata, *self._pool.getGeometryDatas()):
             history_free(gd)
         self.theta_to_q = ThetaToQ(model)
-        self._broad = self._broad_phase_data()
+        self.broad = self._broad_phase_data()  # what _proven_free reads after theta
         self.proven_free(np.zeros((1, 8)))  # compile / load the cache now
         if self.model.nq != model.model.nq:
             raise RuntimeError(f"collision model: expected nq = {model.model.nq} but found {self.model.nq}")
@@ -202,8 +202,14 @@ class SelfCollision:
         th = np.atleast_2d(np.asarray(theta, dtype=float))
         if len(th) == 0:
             return np.zeros(0, dtype=bool)
+        return self.colliding_unproven(th, self._proven_free(np.ascontiguousarray(th)))
+
+    def colliding_unproven(self, th: np.ndarray, free: np.ndarray) -> np.ndarray:
+        """:meth:`colliding` of th (N, 8) float64 whose broad phase ``free`` (N,) bool is known
+        (:func:`_proven_free` on :attr:`broad` and :data:`BROAD_MARGIN`): coal decides the rows
+        not proven free."""
         out = np.zeros(len(th), dtype=bool)
-        rest = np.flatnonzero(~self._proven_free(np.ascontiguousarray(th)))
+        rest = np.flatnonzero(~free)
         if len(rest):
             q = self.theta_to_q(th[rest])
             out[rest] = np.asarray(pin.computeCollisionsInParallel(1, self._pool, q.T, True, False), dtype=bool)
@@ -217,7 +223,7 @@ class SelfCollision:
     def _proven_free(self, th: np.ndarray) -> np.ndarray:
         """:meth:`proven_free` of th (N, 8), float64 and C-contiguous already."""
         out = np.empty(len(th), dtype=np.bool_)
-        _proven_free(th, *self._broad, BROAD_MARGIN, out)
+        _proven_free(th, *self.broad, BROAD_MARGIN, out)
         return out
 
     def _broad_phase_data(self) -> tuple:

@@ -30,8 +30,8 @@ from numba import njit
 from services.domain.errors import DarcValueError, check_array
 from services.domain.robot import NTHETA, FetchModel, clip_bounded_1d, wrap_angle, wrap_scalar
 from services.domain.candidates import CandidateSet, seeded_normals
-from services.domain.fastfk import FastDLS, FastFK, _fk
-from services.sampler.collision import SelfCollision
+from services.domain.fastfk import FastDLS, FastFK, _dls, _fk
+from services.sampler.collision import BROAD_MARGIN, SelfCollision, _proven_free
 from services.sampler.cvae import CVAE, load_model
 
 
@@ -130,6 +130,26 @@ def _within(th, bounded, lo, hi, out):  # pragma: no cover - compiled
             if bounded[j] and not (th[i, j] >= lo[j] and th[i, j] <= hi[j]):
                 ok = False
         out[i] = ok
+
+
+@njit(cache=True, nogil=True)
+def _refine_rows(cand, err, rows, refine, s, iters, lam2, Rs, ps, ax, Ree, pee, bounded, lo, hi,
+                 screen, gRs, gps, gax, gj, gR, gp, gh, grad, pairs, margin,
+                 th_out, err_out, ok_out, free_out):  # pragma: no cover - compiled
+    """One batch of :meth:`CVAESampler.generate`'s best-first pass in one call: rows ``rows`` of
+    cand (n, 8) / err (n, 6) into th_out / err_out (len(rows), ...), refined (``refine``) by the
+    DLS kernel onto s (FastDLS's arithmetic), ok_out = within the limits (:func:`_within`; all
+    True without refinement), free_out = proven free by the broad phase (``screen``; the chain
+    gRs..gax, then the shapes, as :attr:`SelfCollision.broad`)."""
+    for i in range(rows.shape[0]):
+        th_out[i] = cand[rows[i]]
+        err_out[i] = err[rows[i]]
+        ok_out[i] = True
+    if refine:
+        _dls(th_out, s, iters, lam2, Rs, ps, ax, Ree, pee, err_out)
+        _within(th_out, bounded, lo, hi, ok_out)
+    if screen:
+        _proven_free(th_out, gRs, gps, gax, gj, gR, gp, gh, grad, pairs, margin, free_out)
 
 
 @njit(cache=True, nogil=True)
@@ -235,9 +255,13 @@ class CVAESampler:
         self._lo_tol, self._hi_tol = lim.lower - LIMIT_TOLERANCE, lim.upper + LIMIT_TOLERANCE
         self._data = self.model.create_data()  # for f(theta0): the model's default data is the planner's
         self._dls = FastDLS(self.model)
+        Rs, ps, ax = self._dls.chain[:3]
+        self._no_broad = (Rs, ps, ax, np.zeros(0, np.int64), np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros((0, 3)),
+                          np.zeros(0), np.zeros((0, 2), np.int64))  # the broad phase's types, for no screening
         if engine == "numpy":
             self._filter(np.zeros((1, NTHETA)), np.zeros(6), np.zeros(NTHETA))  # compile / load the caches now
         self._within(np.zeros((1, NTHETA)))
+        self._refine_batch(np.zeros((1, NTHETA)), np.zeros((1, 6)), np.zeros(1, np.int64), np.zeros(6))
         _limit_state((self._lo + self._hi) / 2, self._bounded, self._lo, self._hi, self._lo_tol, self._hi_tol)
         _unwrap_offset(np.zeros(NTHETA), self._cont, np.empty(NTHETA), np.empty(NTHETA))
 
@@ -344,15 +368,12 @@ class CVAESampler:
         while n_kept < K and pos < len(order):
             batch = order[pos: pos + K - n_kept]
             pos += len(batch)
-            th, er = cand[batch], err[batch]
-            if self.refine:
-                th, er = self._dls(th, s, iters=self.refine_iters)  # dls_refine's kernel
-                ok = self._within(th)
-                if not ok.all():
-                    n_ref += int(np.count_nonzero(~ok))
-                    th, er = th[ok], er[ok]
-            if self._collision is not None and len(th):
-                hit = self._collision.colliding(th)
+            th, er, ok, proven = self._refine_batch(cand, err, batch, s)
+            if not ok.all():  # refined off its limits (or NaN: DLS at the Euler singularity)
+                n_ref += int(np.count_nonzero(~ok))
+                th, er, proven = th[ok], er[ok], proven[ok]
+            if self._collision is not None and len(th) and not proven.all():
+                hit = self._collision.colliding_unproven(th, proven)
                 if hit.any():
                     n_coll += int(np.count_nonzero(hit))
                     free = ~hit
@@ -376,6 +397,19 @@ class CVAESampler:
                 f"{n_pose} pose MSE > {self.mse_tol}, {n_coll} in self-collision"
                 + (f", {n_ref} refined off limits; refined by {self.refine_iters} DLS steps)" if self.refine else ")"))
         return CandidateSet(cand, np.abs(err).max(axis=1), False, note)
+
+    def _refine_batch(self, cand, err, rows, s):
+        """:func:`_refine_rows` of ``rows`` (int array) of the filtered cand / err onto s: (th, err,
+        within limits, proven free), with ``refine`` and self-collision as constructed (the
+        DLS step of :func:`dls_refine`, damping 1e-3; the broad phase of SelfCollision.colliding)."""
+        n = len(rows)
+        th, er = np.empty((n, NTHETA)), np.empty((n, 6))
+        ok, proven = np.empty(n, dtype=np.bool_), np.ones(n, dtype=np.bool_)
+        col = self._collision
+        _refine_rows(cand, err, rows, self.refine, s, self.refine_iters, 1e-3 ** 2, *self._dls.chain, self._bounded,
+                     self._lo, self._hi, col is not None, *(col.broad if col is not None else self._no_broad),
+                     BROAD_MARGIN, th, er, ok, proven)
+        return th, er, ok, proven
 
     def _within(self, th: np.ndarray) -> np.ndarray:
         """``FetchModel.within_limits(th)`` (N, 8) -> (N,) bool, compiled (comparisons only)."""
