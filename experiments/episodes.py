@@ -133,13 +133,14 @@ class ForecastMemo:
     computed once per (t, history) and shared by every episode on that path (the realised
     human path depends on (scenario, eta, seed, steps) alone, not on the robot).
 
-    backend : the predictor name ('lstm', ...; not 'nominal', whose horizon is the episode's H).
+    backend : the predictor name ('lstm', ...), or a predictor object (the known nominal path's,
+    whose horizon is the episode's H: one memo per (path, H)).
     """
 
-    def __init__(self, backend: str):
+    def __init__(self, backend):
         from services.predictor.forecast import make_predictor
 
-        self.backend = make_predictor(backend)
+        self.backend = make_predictor(backend) if isinstance(backend, str) else backend
         self.memo: dict = {}
         self.hits = 0
 
@@ -199,12 +200,28 @@ def twin_spec(spec: dict) -> dict:
     return spec if twin is None or spec["drift"] != "mean" else {**spec, "method": twin}
 
 
+def _memo(memos: dict, spec: dict) -> ForecastMemo:
+    """The bundle's forecast memo of spec's human path: the LSTM's per path, the nominal path's
+    per (path, H), built from the path the episode's Simulation realises (the same arrays)."""
+    if spec["predictor"] != "nominal":
+        key = path_key(spec)
+        return memos.get(key) or memos.setdefault(key, ForecastMemo(spec["predictor"]))
+    key = (path_key(spec), int(spec["H"]))
+    if key not in memos:
+        from services.predictor.forecast import make_predictor
+        from services.simulator.episode import Simulation
+
+        nominal = Simulation(episode_config(spec).simulation(), _model()).nominal
+        memos[key] = ForecastMemo(make_predictor("nominal", nominal=nominal, horizon=int(spec["H"])))
+    return memos[key]
+
+
 def run_bundle(specs: list[dict]) -> list[dict]:
     """:func:`run_local` of each spec, in order, one forecast memo per human path (:func:`path_key`).
 
     The unit of work of the experiment grid: a Dask task (experiments/table3/run.py) runs one
-    bundle of the episodes that share a human path, so the LSTM runs once per step of that path
-    instead of once per episode. An episode whose :func:`twin_spec` (with the same traces kept)
+    bundle of the episodes that share a human path, so the LSTM (and the nominal path's window)
+    runs once per step of that path instead of once per episode. An episode whose :func:`twin_spec` (with the same traces kept)
     has run in the bundle is not run again: its result is a copy of the twin's, ``wall_s``
     included. Results are exactly those of separate :func:`run_local` calls but for that wall time.
     """
@@ -217,10 +234,7 @@ def run_bundle(specs: list[dict]) -> list[dict]:
         if key in done:
             out.append(dict(done[key]))
             continue
-        fc = None
-        if spec["predictor"] != "nominal":
-            fc = memos.get(path_key(spec)) or memos.setdefault(path_key(spec), ForecastMemo(spec["predictor"]))
-        out.append(run_local(spec, forecasts=fc))
+        out.append(run_local(spec, forecasts=_memo(memos, spec)))
         done[key] = out[-1]
     return out
 

@@ -35,6 +35,8 @@ def test_bundle_shares_forecasts_and_equals_separate_episodes():
              for m in ("PO-HU", "NPO-HU") for v in ("paper", "darc")]
     assert [len(b) for b in bundles(specs + [make_spec("A", "nominal", "PO-HU", 8, 1500.0, 0.3, 1, 20)])] == [4, 1]
     assert computed(run_bundle(specs)) == computed([run_local(s) for s in specs])
+    nominal = [make_spec("B", "nominal", m, H, 1500.0, 0.3, 1, 20, variant="darc") for m in ("PO-HU", "NPO-HU") for H in (4, 8)]
+    assert computed(run_bundle(nominal)) == computed([run_local(s) for s in nominal])  # one window memo per H
     memo = ForecastMemo("lstm")
     for s in specs:
         run_local(s, forecasts=memo)
