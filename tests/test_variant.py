@@ -397,6 +397,32 @@ def test_service_config_passes_the_variant_to_the_planner():
         PlannerServiceConfig(variant="nope")
 
 
+def test_lag_owed_equals_the_numpy_statements_it_replaced():
+    """``fast.lag_owed`` (issue 17) computes lag_start's owed motion with the statements' own
+    arithmetic: owed = u_prev[1:] - wrapped_delta(theta0, th_prev) / dt, max |owed| with numpy's
+    NaN, and the base's ``u_prev[0] - (cos, sin)(phi_prev) @ (xy - xy_prev) / dt``, to the bit."""
+    from services.planner.fast import lag_owed
+
+    model = FetchModel()
+    cont = np.ascontiguousarray(model.limits.continuous)
+    rng = np.random.default_rng(5)
+    for n in range(3000):
+        th_prev = rng.uniform(-7, 7, 8)
+        theta0 = th_prev + rng.normal(0, 10 ** rng.uniform(-12, 0), 8)
+        xy_prev, u_prev = rng.normal(0, 3, 2), rng.normal(0, 1, 9)
+        xy = xy_prev + rng.normal(0, 10 ** rng.uniform(-12, -1), 2)
+        if n % 100 == 0:
+            u_prev[rng.integers(1, 9)] = np.nan
+        owed_ref = u_prev[1:] - model.wrapped_delta(theta0, th_prev) / 0.1
+        moved = float(np.array([np.cos(th_prev[0]), np.sin(th_prev[0])]) @ (xy - xy_prev))
+        owed = np.empty(8)
+        worst, owed_v = lag_owed(theta0, xy, th_prev, xy_prev, u_prev, cont, 0.1, owed)
+        assert np.array_equal(owed.view(np.int64), owed_ref.view(np.int64))
+        ref_worst = np.abs(owed_ref).max()
+        assert (np.isnan(worst) and np.isnan(ref_worst)) or worst == ref_worst
+        assert owed_v == u_prev[0] - moved / 0.1
+
+
 def test_lag_start_plans_from_the_motion_the_plant_still_owes():
     """lag_gain (darc 0.5, paper 0): after a plan at step k-1 that commanded u, a state short of
     theta(k-1) + dt u is moved on by gamma dt (u - achieved rate); the base likewise along its

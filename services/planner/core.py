@@ -40,7 +40,7 @@ from services.domain.human import Disturbance
 from services.domain.robot import NPOSE, NTHETA, NU, FetchModel, wrap_angle
 from services.domain.scenario import THETA_GIVEN
 from services.planner import riccati
-from services.planner.fast import FusedEvaluator
+from services.planner.fast import FusedEvaluator, lag_owed
 
 
 @dataclass(frozen=True)
@@ -416,6 +416,7 @@ class Planner:
         # the mean drift per step a forecast window holds (drift 'mean'); the nominal one has none
         self._window_drift = (self.dist_true.D @ self.dist_true.alpha)[:2] if config.drift == "mean" else None
         self._fused = FusedEvaluator(self.model) if config.evaluator == "compiled" else None
+        self._cont = np.ascontiguousarray(self.model.limits.continuous)
         rho = max(0.0, 1.0 - config.dt / config.tau) if config.spread else 0.0
         self._rho_pow = rho ** np.arange(config.H)[:, None]  # (H, 1) rho^k of offsets()
         self.step = 0
@@ -570,11 +571,10 @@ class Planner:
         if not g or last is None or last[0] != self.step - 1:
             return theta0, base_xy
         _, th_prev, xy_prev, u_prev = last
-        dt = self.config.dt
-        owed = u_prev[1:] - self.model.wrapped_delta(theta0, th_prev) / dt
-        moved = float(np.array([np.cos(th_prev[0]), np.sin(th_prev[0])]) @ (base_xy - xy_prev))  # eq. (2): v along phi(k-1)
-        owed_v = u_prev[0] - moved / dt
-        if max(np.abs(owed).max(), abs(owed_v)) <= LAG_TOL:
+        dt = float(self.config.dt)
+        owed = np.empty(NTHETA)  # u_prev[1:] - wrapped_delta(theta0, th_prev) / dt, and the base's along
+        worst, owed_v = lag_owed(theta0, base_xy, th_prev, xy_prev, u_prev, self._cont, dt, owed)  # phi(k-1): eq. (2)
+        if max(worst, abs(owed_v)) <= LAG_TOL:
             return theta0, base_xy
         head = np.array([np.cos(theta0[0]), np.sin(theta0[0])])
         return self.model.clip_theta(theta0 + g * dt * owed), base_xy + g * dt * owed_v * head

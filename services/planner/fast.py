@@ -148,6 +148,28 @@ def _feasible(theta0, u_total, u_max, bounded, lo, hi, dt):  # pragma: no cover 
     return True
 
 
+@njit(cache=True, nogil=True)
+def lag_owed(theta0, base_xy, th_prev, xy_prev, u_prev, cont, dt, owed):  # pragma: no cover - compiled
+    """The motion still owed to the last command (``Planner.lag_start``'s statements, their
+    arithmetic): owed (8,) = ``u_prev[1:] - wrapped_delta(theta0, th_prev) / dt``; returns
+    (max |owed| (NaN if any is NaN, as numpy's max), owed_v = ``u_prev[0] - moved / dt``) with
+    ``moved = cos(phi_prev) dx + sin(phi_prev) dy``, numpy's two-term dot (tests)."""
+    m = 0.0
+    nan = False
+    for i in range(theta0.shape[0]):
+        x = theta0[i] - th_prev[i]
+        if cont[i]:
+            x = wrap_scalar(x)
+        owed[i] = u_prev[i + 1] - x / dt
+        a = abs(owed[i])
+        if a != a:
+            nan = True
+        elif i == 0 or a > m:
+            m = a
+    moved = math.cos(th_prev[0]) * (base_xy[0] - xy_prev[0]) + math.sin(th_prev[0]) * (base_xy[1] - xy_prev[1])
+    return (math.nan if nan else m), u_prev[0] - moved / dt
+
+
 class FusedEvaluator:
     """Evaluate candidate sets for one model; holds one Pinocchio ``Data`` (one per worker)."""
 
