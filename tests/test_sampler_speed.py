@@ -430,6 +430,27 @@ def test_pose_error_of_one_pose_equals_the_batch_path():
     assert np.array_equal(single.view(np.int64), pose_error(S, R).view(np.int64))
 
 
+@pytest.mark.parametrize("tol", [0.0, 1e-3])
+def test_within_limits_equals_its_numpy_statements(fm, tol):
+    """``within_limits`` of float64 rows (compiled, issue 17) gives the numpy statements'
+    answer: inside, exactly at, just past the limits (by tol), NaN; one row, many, none."""
+    rng = np.random.default_rng(12)
+    lim = fm.limits
+    b = ~lim.continuous
+    th = _configs(fm, rng, 2000)
+    at = rng.random(th.shape) < 0.05
+    edge = np.where(rng.random(th.shape) < 0.5, lim.lower - tol, lim.upper + tol)
+    th[at] = edge[at]
+    past = rng.random(th.shape) < 0.02
+    th[past] = (edge + np.where(edge < 0, -1e-12, 1e-12))[past]
+    th[rng.random(th.shape) < 0.005] = np.nan
+    ref = ((th[:, b] >= lim.lower[b] - tol) & (th[:, b] <= lim.upper[b] + tol)).all(axis=1)
+    assert 0.05 < ref.mean() < 0.95
+    assert np.array_equal(fm.within_limits(th, tol), ref)
+    assert np.array_equal(np.concatenate([fm.within_limits(t, tol) for t in th]), ref)
+    assert fm.within_limits(th[:0], tol).shape == (0,)
+
+
 def test_clip_theta_of_one_configuration_equals_np_clip(fm):
     """``clip_theta`` of one (8,) configuration takes a compiled pass; it equals np.clip on the
     bounded joints (the statement it replaces, which the batch path still runs) to the bit, with

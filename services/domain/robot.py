@@ -121,6 +121,18 @@ def integrate_1d(theta, u, dt, u_max, bounded, lo, hi, th_out, uc_out):  # pragm
 
 
 @njit(cache=True, nogil=True)
+def _within_rows(th, bounded, lo, hi, tol, out):  # pragma: no cover - compiled
+    """:meth:`FetchModel.within_limits` of th (N, 8) into out (N,): ``lo - tol <= x <= hi + tol``
+    on every bounded joint (NaN fails), the numpy statements' comparisons."""
+    for n in range(th.shape[0]):
+        ok = True
+        for j in range(th.shape[1]):
+            if bounded[j] and not (th[n, j] >= lo[j] - tol and th[n, j] <= hi[j] + tol):
+                ok = False
+        out[n] = ok
+
+
+@njit(cache=True, nogil=True)
 def _fill_q(th, q1, th1, q2, th2, q):  # pragma: no cover - compiled
     """Pinocchio's q (nq,) of one configuration th (8,): the revolute joints' angles, then
     (cos, sin) of the continuous ones (what :meth:`FetchModel.theta_to_q` writes)."""
@@ -427,6 +439,11 @@ class FetchModel:
 
     def within_limits(self, theta: np.ndarray, tol: float = 0.0) -> np.ndarray:
         """Boolean (N,) : bounded joints within their limits (continuous joints always pass)."""
+        if type(theta) is np.ndarray and theta.dtype == np.float64 and theta.shape[-1:] == (NTHETA,) and theta.ndim <= 2:
+            th = theta.reshape(-1, NTHETA)  # the planner's one-row checks: one compiled pass, the same comparisons
+            out = np.empty(len(th), dtype=np.bool_)
+            _within_rows(th, self._bounded, self.limits.lower, self.limits.upper, float(tol), out)
+            return out
         th = np.atleast_2d(theta)
         b = ~self.limits.continuous
         return ((th[:, b] >= self.limits.lower[b] - tol) & (th[:, b] <= self.limits.upper[b] + tol)).all(axis=1)
