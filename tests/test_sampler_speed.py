@@ -451,6 +451,31 @@ def test_within_limits_equals_its_numpy_statements(fm, tol):
     assert fm.within_limits(th[:0], tol).shape == (0,)
 
 
+def test_numpy_decoder_equals_its_numpy_statements(fm):
+    """The CVAE decoder's elementwise steps are compiled (issue 17): the input row, bias + ReLU,
+    the head. Its output equals the numpy statements they replace to the bit (the products stay
+    numpy's float32 matmuls), over configurations across the joint space."""
+    smp = CVAESampler(fetch_model=fm)
+    D = smp._np_decoder
+
+    def reference(xi, s, theta0):
+        cond = np.concatenate([(s - D.s_mean) / D.s_std, (theta0 - D.t_mean) / D.t_std])
+        h = np.empty((len(xi), xi.shape[1] + len(cond)), dtype=np.float32)
+        h[:, : xi.shape[1]], h[:, xi.shape[1]:] = xi, cond
+        for W, b in zip(D.W[:2], D.b[:2]):
+            h = h @ W
+            h += b
+            np.maximum(h, 0.0, out=h)
+        return theta0 + D.delta_scale * (h @ D.W[2] + D.b[2]).astype(np.float64)
+
+    rng = np.random.default_rng(13)
+    for _ in range(200):
+        th0 = fm.random_theta(rng, 1)[0]
+        xi = rng.standard_normal((100, D.W[0].shape[0] - 14)) * rng.uniform(0.1, 3)
+        s = fm.fk(th0)
+        assert np.array_equal(D(xi, s, th0).view(np.int64), reference(xi, s, th0).view(np.int64))
+
+
 def test_clip_theta_of_one_configuration_equals_np_clip(fm):
     """``clip_theta`` of one (8,) configuration takes a compiled pass; it equals np.clip on the
     bounded joints (the statement it replaces, which the batch path still runs) to the bit, with

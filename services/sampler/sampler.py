@@ -35,6 +35,29 @@ from services.sampler.collision import BROAD_MARGIN, SelfCollision, _proven_free
 from services.sampler.cvae import CVAE, load_model
 
 
+@njit(cache=True, nogil=True)
+def _decoder_input(xi, s, theta0, s_mean, s_std, t_mean, t_std, h):  # pragma: no cover - compiled
+    """h (n, latent + 14) float32 = [xi | (s - s_mean) / s_std | (theta0 - t_mean) / t_std]: the
+    condition in float64, then every value rounded to float32 (numpy's concatenate + cast)."""
+    m = xi.shape[1]
+    for i in range(xi.shape[0]):
+        for j in range(m):
+            h[i, j] = xi[i, j]
+        for j in range(6):
+            h[i, m + j] = (s[j] - s_mean[j]) / s_std[j]
+        for j in range(theta0.shape[0]):
+            h[i, m + 6 + j] = (theta0[j] - t_mean[j]) / t_std[j]
+
+
+@njit(cache=True, nogil=True)
+def _bias_relu(h, b):  # pragma: no cover - compiled
+    """h (n, m) float32 in place: ``h += b`` then ``np.maximum(h, 0)`` (NaN kept)."""
+    for i in range(h.shape[0]):
+        for j in range(h.shape[1]):
+            x = h[i, j] + b[j]
+            h[i, j] = x if (x >= 0.0 or x != x) else np.float32(0.0)
+
+
 class NumpyDecoder:
     """The CVAE decoder's forward pass in numpy from the trained weights (34 -> 64 -> 128 -> 8,
     ReLU; float32 like the trained model), with the model's normalisation and residual output.
@@ -54,16 +77,12 @@ class NumpyDecoder:
     def __call__(self, xi: np.ndarray, s: np.ndarray, theta0: np.ndarray) -> np.ndarray:
         """xi (n, latent), s (6,), theta0 (8,) -> theta_hat (n, 8)."""
         n = len(xi)
-        cond = np.concatenate([(s - self.s_mean) / self.s_std, (theta0 - self.t_mean) / self.t_std])
-        h = np.empty((n, xi.shape[1] + len(cond)), dtype=np.float32)
-        h[:, : xi.shape[1]] = xi
-        h[:, xi.shape[1]:] = cond
+        h = np.empty((n, xi.shape[1] + len(s) + len(theta0)), dtype=np.float32)
+        _decoder_input(xi, s, theta0, self.s_mean, self.s_std, self.t_mean, self.t_std, h)
         h = h @ self.W[0]
-        h += self.b[0]
-        np.maximum(h, 0.0, out=h)
+        _bias_relu(h, self.b[0])  # the elementwise steps compiled, the products numpy's (BLAS)
         h = h @ self.W[1]
-        h += self.b[1]
-        np.maximum(h, 0.0, out=h)
+        _bias_relu(h, self.b[1])
         out = (h @ self.W[2] + self.b[2]).astype(np.float64)
         if self.residual:
             return theta0 + self.delta_scale * out
