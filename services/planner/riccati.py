@@ -367,10 +367,18 @@ def _kernel(B, Rinv, Q, d, DSD, e0, cH, J_out, P0_out, q0_out):  # pragma: no co
     q = np.empty(6)
     v = np.empty(6)
     Gv = np.empty(6)
+    eye = True  # R^-1 = I (R = I9, the paper's): B R^-1 sums one B entry and exact zeros, i.e. B + 0.0
+    for l in range(9):
+        for j in range(9):
+            if Rinv[l, j] != (1.0 if l == j else 0.0):
+                eye = False
     for n in range(N):
         # G = B R^-1 B'
         for i in range(6):
             for j in range(9):
+                if eye:
+                    BRi[i, j] = B[n, i, j] + 0.0  # the sum below with Rinv = I: -0.0 comes out +0.0
+                    continue
                 s = 0.0
                 for l in range(9):
                     s += B[n, i, l] * Rinv[l, j]
