@@ -61,6 +61,20 @@ def test_bundle_runs_npo_nhu_once_where_it_is_npo_hu(variant):
     assert computed([d]) == computed([run_local(nhu_n)]) and d["total_cost"] != c["total_cost"]
 
 
+def test_embedded_cluster_workers_run_without_the_statistical_profiler():
+    """The local cluster's workers get LOCAL_WORKER_CONFIG from their Nannies: no profiler thread
+    sampling the episodes' stacks every 10 ms (a worker started by hand keeps Dask's default)."""
+    import dask
+
+    ex = Executor(workers=2, progress=False)
+    try:
+        ex._start()
+        got = ex.client.run(lambda: dask.config.get("distributed.worker.profile.enabled"))
+    finally:
+        ex.close()
+    assert len(got) == 2 and set(got.values()) == {False}
+
+
 def test_killed_worker_grid_completes_equal_to_in_process(tmp_path):
     from distributed import LocalCluster
 

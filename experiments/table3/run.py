@@ -44,6 +44,11 @@ RECONNECTS = 5
 COMM_TIMEOUTS = {"distributed.comm.timeouts.connect": "120s", "distributed.comm.timeouts.tcp": "600s"}
 """Dask's defaults (30 s) lose the scheduler on a machine loaded ten times over its cores."""
 
+LOCAL_WORKER_CONFIG = {"distributed.worker.profile.enabled": False}
+"""The embedded cluster's workers do not run Dask's statistical profiler (a thread that walks the
+task's stack every 10 ms, on cores the episodes use): the dashboard keeps its task stream and
+progress, not its profile page. Workers of ``--scheduler`` keep their own configuration."""
+
 
 def _lost_connection() -> tuple:
     """The exceptions of a lost scheduler connection (futures cancelled with it)."""
@@ -224,6 +229,7 @@ class Executor:
             self.label = f"Dask scheduler {self.scheduler}"
         else:
             os.environ.setdefault("OMP_NUM_THREADS", "1")  # the Nanny sets it too (pre-spawn-environ)
+            dask.config.set(LOCAL_WORKER_CONFIG)  # the Nannies hand this configuration to their workers
             for name in ("distributed", "distributed.nanny", "distributed.scheduler", "distributed.core"):
                 logging.getLogger(name).setLevel(logging.ERROR)  # the nannies and scheduler live in this process
             self.cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
