@@ -18,6 +18,7 @@ processes over Zenoh in lockstep (``darc up``, kinematic plant) and returns its 
 from __future__ import annotations
 
 import contextlib
+import copy
 import io
 import json
 import os
@@ -221,9 +222,10 @@ def run_bundle(specs: list[dict]) -> list[dict]:
 
     The unit of work of the experiment grid: a Dask task (experiments/table3/run.py) runs one
     bundle of the episodes that share a human path, so the LSTM (and the nominal path's window)
-    runs once per step of that path instead of once per episode. An episode whose :func:`twin_spec` (with the same traces kept)
-    has run in the bundle is not run again: its result is a copy of the twin's, ``wall_s``
-    included. Results are exactly those of separate :func:`run_local` calls but for that wall time.
+    runs once per step of that path instead of once per episode. An episode whose
+    :func:`twin_spec` (with the same traces kept) has run in the bundle is not run again: its
+    result is a copy of the twin's, its timings (``wall_s``, ``plan_mean_ms``) included. Results
+    are exactly those of separate :func:`run_local` calls but for those timings.
     """
     single_thread()
     memos: dict = {}
@@ -232,7 +234,7 @@ def run_bundle(specs: list[dict]) -> list[dict]:
     for spec in specs:
         key = (json.dumps(twin_spec(spec), sort_keys=True), keeps_costs(spec), keeps_paths(spec))
         if key in done:
-            out.append(dict(done[key]))
+            out.append(copy.deepcopy(done[key]))
             continue
         out.append(run_local(spec, forecasts=_memo(memos, spec)))
         done[key] = out[-1]

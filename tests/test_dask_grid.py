@@ -21,7 +21,7 @@ TIMINGS = ("wall_s", "plan_mean_ms")  # measured, not computed: the only fields 
 
 
 def grid(trials: int, steps: int) -> list[dict]:
-    """Both variants, an LSTM and a nominal trajectory, two methods (bundles of 4 and singles)."""
+    """Both variants, an LSTM and a nominal trajectory, two methods (bundles of 4)."""
     kw = dict(methods=("PO-HU", "NPO-HU"), trajs=("A_N", "B_P"), qs=(1500.0,), etas=(0.3,))
     return table3_specs(trials, steps, variant="paper", **kw) + table3_specs(trials, steps, variant="darc", **kw)
 
@@ -37,6 +37,7 @@ def test_bundle_shares_forecasts_and_equals_separate_episodes():
     assert computed(run_bundle(specs)) == computed([run_local(s) for s in specs])
     nominal = [make_spec("B", "nominal", m, H, 1500.0, 0.3, 1, 20, variant="darc") for m in ("PO-HU", "NPO-HU") for H in (4, 8)]
     assert computed(run_bundle(nominal)) == computed([run_local(s) for s in nominal])  # one window memo per H
+    assert [len(b) for b in bundles(nominal)] == [4]  # the grid bundles a nominal path's episodes too
     memo = ForecastMemo("lstm")
     for s in specs:
         run_local(s, forecasts=memo)

@@ -468,6 +468,14 @@ def test_numpy_decoder_equals_its_numpy_statements(fm):
             np.maximum(h, 0.0, out=h)
         return theta0 + D.delta_scale * (h @ D.W[2] + D.b[2]).astype(np.float64)
 
+    from services.sampler.sampler import _bias_relu
+
+    h = np.array([[-0.0, 0.0, -1e-30, 1e-30, np.nan, -np.inf, 3.0, -0.0]], dtype=np.float32)
+    b = np.array([-0.0, -0.0, 0.0, 0.0, 1.0, 1.0, -3.0, 0.0], dtype=np.float32)
+    ref = h + b
+    np.maximum(ref, 0.0, out=ref)
+    _bias_relu(h, b)  # signed zeros, NaN, -inf: numpy's maximum to the bit
+    assert np.array_equal(h.view(np.int32), ref.view(np.int32))
     rng = np.random.default_rng(13)
     for _ in range(200):
         th0 = fm.random_theta(rng, 1)[0]

@@ -447,7 +447,7 @@ def _timing(tm: dict, meta: dict) -> list[str]:
              f"episodes of the grid run, both variants and Table 4 included). Table 4 adds "
              f"{tm['projected_full_table4_extra_episodes']} episodes (H = 1, 6 and H = 8 for P / 4 for N). "
              "NPO-NHU's P time is NPO-HU's: there the two are one controller, and a bundle runs it once "
-             "(experiments.episodes.twin_spec).\n")
+             "(experiments.episodes.twin_spec); the throughput counts those copies as episodes.\n")
     return L
 
 

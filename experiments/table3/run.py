@@ -169,19 +169,16 @@ def _journal(path: Path) -> dict:
 
 # ---------------------------------------------------------------------------- execution
 def bundles(specs: list[dict]) -> list[list[int]]:
-    """Indices of ``specs`` grouped into units of work: the LSTM episodes of one human path
-    (:func:`experiments.episodes.path_key`) together, every nominal episode alone.
+    """Indices of ``specs`` grouped into units of work: the episodes of one human path
+    (:func:`experiments.episodes.path_key`) together, which share its forecasts (the LSTM's, or
+    the known nominal path's window per H) and the NPO-NHU twin (``run_bundle``).
 
     Ordered by seed, then largest first: the grid fills seed by seed, so a run stopped early
     holds the first seeds of every cell (``--trials K`` then renders them from the cache)."""
     groups: dict = {}
-    out = []
     for i, s in enumerate(specs):
-        if s["predictor"] == "nominal":
-            out.append([i])
-        else:
-            groups.setdefault(path_key(s), []).append(i)
-    return sorted(out + list(groups.values()), key=lambda u: (int(specs[u[0]]["seed"]), -len(u)))
+        groups.setdefault(path_key(s), []).append(i)
+    return sorted(groups.values(), key=lambda u: (int(specs[u[0]]["seed"]), -len(u)))
 
 
 def loadavg() -> float | None:

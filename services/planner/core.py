@@ -431,10 +431,11 @@ class Planner:
     def _warm_control(self) -> None:
         """Run once, now, what a step runs only sometimes: a spread pose transition (its null-space
         refinement: 18 ms on its first call, at step 4 of a 100 Hz realtime episode, where it
-        missed the deadline) and, with ``solver='qp'``, the QP module's imports and the limit-aware QP
+        missed the deadline), lag_start's compiled kernel (first used at step 1) and, with ``solver='qp'``, the QP module's imports and the limit-aware QP
         for this horizon. Leaves the planner's state untouched."""
         th = np.array(THETA_GIVEN, dtype=float)
         self.transition(th, th + 0.01)
+        lag_owed(th, np.zeros(2), th, np.zeros(2), np.zeros(NU), self._cont, float(self.config.dt), np.empty(NTHETA))
         if self.config.solver != "qp":
             return
         from services.planner.constrained import solve_constrained

@@ -377,7 +377,7 @@ def _kernel(B, Rinv, Q, d, DSD, e0, cH, J_out, P0_out, q0_out):  # pragma: no co
         for i in range(6):
             for j in range(9):
                 if eye:
-                    BRi[i, j] = B[n, i, j] + 0.0  # the sum below with Rinv = I: -0.0 comes out +0.0
+                    BRi[i, j] = B[n, i, j] + 0.0  # the sum below with Rinv = I and B finite: -0.0 comes out +0.0
                     continue
                 s = 0.0
                 for l in range(9):

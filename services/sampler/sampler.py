@@ -51,11 +51,12 @@ def _decoder_input(xi, s, theta0, s_mean, s_std, t_mean, t_std, h):  # pragma: n
 
 @njit(cache=True, nogil=True)
 def _bias_relu(h, b):  # pragma: no cover - compiled
-    """h (n, m) float32 in place: ``h += b`` then ``np.maximum(h, 0)`` (NaN kept)."""
+    """h (n, m) float32 in place: ``h += b`` then ``np.maximum(h, 0)``: NaN kept, -0.0 and below
+    give +0.0, as numpy's maximum does."""
     for i in range(h.shape[0]):
         for j in range(h.shape[1]):
             x = h[i, j] + b[j]
-            h[i, j] = x if (x >= 0.0 or x != x) else np.float32(0.0)
+            h[i, j] = x if (x > 0.0 or x != x) else np.float32(0.0)
 
 
 class NumpyDecoder:

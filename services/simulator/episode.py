@@ -121,6 +121,7 @@ class Simulation:
         self.missed = 0
         self.state = self.plant.reset(np.array([0.0, 0.0, theta_init[0]]), theta_init[1:])
         self.EE[0], self.TH[0] = self.state.ee, self.state.theta
+        pose_error(self.state.ee, self.r[0])  # loads its compiled kernel now, not on the first step
 
     @property
     def done(self) -> bool:

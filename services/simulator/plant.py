@@ -74,6 +74,9 @@ class KinematicPlant:
         self._saturated = False
         self.saturations = 0
         self._bounded = np.ascontiguousarray(~model.limits.continuous)
+        lim = model.limits  # load the compiled step now, not on the first command
+        _kinematic_step(np.zeros(3), np.zeros(NTHETA - 1), np.zeros(NU), float(dt), lim.u_max, self._bounded,
+                        lim.lower, lim.upper, np.empty(3), np.empty(NTHETA), np.empty(NU))
 
     def reset(self, base: np.ndarray, arm: np.ndarray) -> RobotState:
         self._base = check_array("base", base, (3,)).copy()
