@@ -88,31 +88,33 @@ def _wrapped_delta_1d(theta, ref, cont, out):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
+def clip_scalar(x, lo, hi):  # pragma: no cover - compiled
+    """numpy's clip ufunc of one float64: NaN kept, then ``x > lo ? x : lo``, then
+    ``x < hi ? x : hi`` (a bound equal to x is taken, signed zeros included)."""
+    if x != x:
+        return x
+    x = x if x > lo else lo
+    return x if x < hi else hi
+
+
+@njit(cache=True, nogil=True)
 def clip_bounded_1d(th, bounded, lo, hi):  # pragma: no cover - compiled
-    """th (8,) float64 in place: each bounded joint i clipped to [lo[i], hi[i]] with the comparisons
-    of numpy's clip ufunc (NaN kept, then ``x > lo ? x : lo``, then ``x < hi ? x : hi``)."""
+    """th (8,) float64 in place: each bounded joint i clipped to [lo[i], hi[i]] (:func:`clip_scalar`)."""
     for i in range(th.shape[0]):
-        x = th[i]
-        if bounded[i] and x == x:
-            x = x if x > lo[i] else lo[i]
-            th[i] = x if x < hi[i] else hi[i]
+        if bounded[i]:
+            th[i] = clip_scalar(th[i], lo[i], hi[i])
 
 
 @njit(cache=True, nogil=True)
 def integrate_1d(theta, u, dt, u_max, bounded, lo, hi, th_out, uc_out):  # pragma: no cover - compiled
     """:meth:`FetchModel.integrate` of theta (8,) and u (9,) float64 into th_out (8,) and
     uc_out (9,), with its arithmetic: u clipped to +-u_max with the clip ufunc's comparisons
-    (NaN kept), ``phi + dt phi_dot`` and ``q + dt q_dot``, then :func:`clip_bounded_1d`.
+    (:func:`clip_scalar`), ``phi + dt phi_dot`` and ``q + dt q_dot``, then :func:`clip_bounded_1d`.
     Returns whether any element was clipped (``(uc != u).any()``)."""
     clipped = False
     for i in range(u.shape[0]):
-        x = u[i]
-        if x == x:
-            m = u_max[i]
-            x = x if x > -m else -m
-            x = x if x < m else m
-        uc_out[i] = x
-        clipped = clipped or x != u[i]
+        uc_out[i] = clip_scalar(u[i], -u_max[i], u_max[i])
+        clipped = clipped or uc_out[i] != u[i]
     th_out[0] = theta[0] + dt * uc_out[1]
     for j in range(1, theta.shape[0]):
         th_out[j] = theta[j] + dt * uc_out[j + 1]
@@ -121,7 +123,7 @@ def integrate_1d(theta, u, dt, u_max, bounded, lo, hi, th_out, uc_out):  # pragm
 
 
 @njit(cache=True, nogil=True)
-def _within_rows(th, bounded, lo, hi, tol, out):  # pragma: no cover - compiled
+def within_rows(th, bounded, lo, hi, tol, out):  # pragma: no cover - compiled
     """:meth:`FetchModel.within_limits` of th (N, 8) into out (N,): ``lo - tol <= x <= hi + tol``
     on every bounded joint (NaN fails), the numpy statements' comparisons."""
     for n in range(th.shape[0]):
@@ -442,7 +444,7 @@ class FetchModel:
         if type(theta) is np.ndarray and theta.dtype == np.float64 and theta.shape[-1:] == (NTHETA,) and theta.ndim <= 2:
             th = theta.reshape(-1, NTHETA)  # the planner's one-row checks: one compiled pass, the same comparisons
             out = np.empty(len(th), dtype=np.bool_)
-            _within_rows(th, self._bounded, self.limits.lower, self.limits.upper, float(tol), out)
+            within_rows(th, self._bounded, self.limits.lower, self.limits.upper, float(tol), out)
             return out
         th = np.atleast_2d(theta)
         b = ~self.limits.continuous

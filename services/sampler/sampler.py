@@ -28,7 +28,7 @@ import torch
 from numba import njit
 
 from services.domain.errors import DarcValueError, check_array
-from services.domain.robot import NTHETA, FetchModel, clip_bounded_1d, wrap_angle, wrap_scalar
+from services.domain.robot import NTHETA, FetchModel, clip_bounded_1d, within_rows, wrap_angle, wrap_scalar
 from services.domain.candidates import CandidateSet, seeded_normals
 from services.domain.fastfk import FastDLS, FastFK, _dls, _fk
 from services.sampler.collision import BROAD_MARGIN, SelfCollision, _proven_free
@@ -142,23 +142,12 @@ def _filter(cand, s, theta0, bounded, lo, hi, mse_tol, Rs, ps, ax, Ree, pee,
 
 
 @njit(cache=True, nogil=True)
-def _within(th, bounded, lo, hi, out):  # pragma: no cover - compiled
-    """``FetchModel.within_limits`` (tol 0) of th (N, 8) into out (N,) bool."""
-    for i in range(th.shape[0]):
-        ok = True
-        for j in range(th.shape[1]):
-            if bounded[j] and not (th[i, j] >= lo[j] and th[i, j] <= hi[j]):
-                ok = False
-        out[i] = ok
-
-
-@njit(cache=True, nogil=True)
 def _refine_rows(cand, err, rows, refine, s, iters, lam2, Rs, ps, ax, Ree, pee, bounded, lo, hi,
                  screen, gRs, gps, gax, gj, gR, gp, gh, grad, pairs, margin,
                  th_out, err_out, ok_out, free_out):  # pragma: no cover - compiled
     """One batch of :meth:`CVAESampler.generate`'s best-first pass in one call: rows ``rows`` of
     cand (n, 8) / err (n, 6) into th_out / err_out (len(rows), ...), refined (``refine``) by the
-    DLS kernel onto s (FastDLS's arithmetic), ok_out = within the limits (:func:`_within`; all
+    DLS kernel onto s (FastDLS's arithmetic), ok_out = within the limits (``within_rows``, tol 0; all
     True without refinement), free_out = proven free by the broad phase (``screen``; the chain
     gRs..gax, then the shapes, as :attr:`SelfCollision.broad`)."""
     for i in range(rows.shape[0]):
@@ -167,7 +156,7 @@ def _refine_rows(cand, err, rows, refine, s, iters, lam2, Rs, ps, ax, Ree, pee, 
         ok_out[i] = True
     if refine:
         _dls(th_out, s, iters, lam2, Rs, ps, ax, Ree, pee, err_out)
-        _within(th_out, bounded, lo, hi, ok_out)
+        within_rows(th_out, bounded, lo, hi, 0.0, ok_out)
     if screen:
         _proven_free(th_out, gRs, gps, gax, gj, gR, gp, gh, grad, pairs, margin, free_out)
 
@@ -434,5 +423,5 @@ class CVAESampler:
     def _within(self, th: np.ndarray) -> np.ndarray:
         """``FetchModel.within_limits(th)`` (N, 8) -> (N,) bool, compiled (comparisons only)."""
         out = np.empty(len(th), dtype=np.bool_)
-        _within(th, self._bounded, self._lo, self._hi, out)
+        within_rows(th, self._bounded, self._lo, self._hi, 0.0, out)
         return out
