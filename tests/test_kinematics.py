@@ -220,6 +220,30 @@ def test_compiled_fk_jacobian_and_dls_equal_pinocchio():
     assert np.max(np.abs(e8)) < 1e-9 < np.max(np.abs(ea))  # it converges, and iterations matter
 
 
+def test_compiled_frame_jacobians_equal_pinocchio_to_the_bit(model):
+    """The planner's compiled evaluation reads each candidate's end-effector frame and
+    LOCAL_WORLD_ALIGNED Jacobian from fastfk.frame_jacobians instead of two Pinocchio calls per
+    candidate: they are Pinocchio's values to the bit (so the episodes do not change), on random
+    configurations past the limits, continuous joints beyond +-pi, and exact angles (0, +-pi/2,
+    +-pi, where signed zeros appear)."""
+    from services.domain.fastfk import chain, frame_jacobians
+
+    rng = np.random.default_rng(11)
+    lo, hi = model.limits.lower.copy(), model.limits.upper.copy()
+    lo[model.limits.continuous], hi[model.limits.continuous] = -3 * np.pi, 3 * np.pi
+    th = rng.uniform(lo - 0.3, hi + 0.3, (3000, NTHETA))
+    th[:500] = rng.choice(np.array([0.0, -0.0, np.pi / 2, -np.pi / 2, np.pi, -np.pi, 1.0]), (500, NTHETA))
+    M, Jw = np.empty((len(th), 3, 4)), np.empty((len(th), 6, NTHETA))
+    frame_jacobians(th, *chain(model), M, Jw)
+    data = model.create_data()
+    q = model.theta_to_q(th)
+    for n in range(len(th)):
+        J_ref = pin.computeFrameJacobian(model.model, data, q[n], model.ee_frame, pin.LOCAL_WORLD_ALIGNED)
+        H_ref = pin.updateFramePlacement(model.model, data, model.ee_frame).homogeneous
+        assert np.array_equal(Jw[n], J_ref), f"row {n}: max |dJ| {np.abs(Jw[n] - J_ref).max():.3g}"
+        assert np.array_equal(M[n], H_ref[:3]), f"row {n}: max |dM| {np.abs(M[n] - H_ref[:3]).max():.3g}"
+
+
 def test_dls_at_the_euler_singularity_returns_nan_rows_instead_of_raising():
     """A configuration within the limits whose end effector points straight down or up (pitch
     exactly +-pi/2, where the Euler-rate rows of J are singular, DESIGN decision 2): the compiled

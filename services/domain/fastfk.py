@@ -124,26 +124,16 @@ class FastFK:
 
 
 @njit(cache=True, nogil=True)
-def _fk_jac_one(th, Rs, ps, ax, Ree, pee, s, J):  # pragma: no cover - compiled
-    """s (6,) and the Euler-rate Jacobian J (6, 8) of one configuration (geometric Jacobian
-    of the serial chain, then E(rpy)^-1 on the angular rows)."""
-    nj = Rs.shape[0]
-    _fk_jac_into(th, Rs, ps, ax, Ree, pee, True, s, J, np.empty((3, 3)), np.empty(3), np.empty((nj, 3)),
-                 np.empty((nj, 3)), np.empty((3, 3)))
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def _fk_jac_into(th, Rs, ps, ax, Ree, pee, with_jac, s, J, R, p, axes, orig, T):  # pragma: no cover - compiled
-    """:func:`_fk_jac_one` on work arrays the caller owns: R (3, 3), p (3,), axes (8, 3),
-    orig (8, 3), T (3, 3) (a loop of calls allocates nothing); with_jac False: s only,
-    J left as it was. The full ``T = R R_k`` products stay: dropping their exact 0 and 1 factors,
-    as :func:`_fk` does, flips the sign of exact zeros, which here reaches J through sin(+-pi)."""
-    nj = Rs.shape[0]
+def _walk(th, Rs, ps, ax, R, p, axes, orig, T):  # pragma: no cover - compiled
+    """The chain of one configuration th (8,) into R (3, 3), p (3,): the last joint's world frame;
+    axes (8, 3) / orig (8, 3): each joint's world axis and origin; T (3, 3) is work space. Per joint
+    ``p += R p_k``, ``T = R R_k`` (the full products), then R = T Rot(axis, q) on the two columns it
+    mixes (Pinocchio's arithmetic: :func:`frame_jacobians` equals its results to the bit)."""
     for i in range(3):
         p[i] = 0.0
         for j in range(3):
             R[i, j] = 1.0 if i == j else 0.0
-    for k in range(nj):
+    for k in range(Rs.shape[0]):
         for i in range(3):
             p[i] += R[i, 0] * ps[k, 0] + R[i, 1] * ps[k, 1] + R[i, 2] * ps[k, 2]
         for i in range(3):
@@ -160,6 +150,53 @@ def _fk_jac_into(th, Rs, ps, ax, Ree, pee, with_jac, s, J, R, p, axes, orig, T):
             R[i, a] = T[i, a]
             R[i, b] = c * tb + sn * td
             R[i, d] = -sn * tb + c * td
+
+
+@njit(cache=True, nogil=True)
+def frame_jacobians(theta, Rs, ps, ax, Ree, pee, M, Jw):  # pragma: no cover - compiled
+    """The end-effector frame of theta (N, 8) into M (N, 3, 4) = [R | p] (world) and its geometric
+    Jacobian into Jw (N, 6, 8), rows [v; w] in LOCAL_WORLD_ALIGNED: joint k's column is
+    (a_k x (p - o_k); a_k). What ``pin.computeFrameJacobian(.., LOCAL_WORLD_ALIGNED)`` and
+    ``pin.updateFramePlacement`` give, equal to the bit (tests/test_kinematics.py)."""
+    nj = Rs.shape[0]
+    R, T, p = np.empty((3, 3)), np.empty((3, 3)), np.empty(3)
+    axes, orig = np.empty((nj, 3)), np.empty((nj, 3))
+    for n in range(theta.shape[0]):
+        _walk(theta[n], Rs, ps, ax, R, p, axes, orig, T)
+        F = M[n]
+        for i in range(3):
+            F[i, 3] = p[i] + R[i, 0] * pee[0] + R[i, 1] * pee[1] + R[i, 2] * pee[2]
+            for j in range(3):
+                F[i, j] = R[i, 0] * Ree[0, j] + R[i, 1] * Ree[1, j] + R[i, 2] * Ree[2, j]
+        for k in range(nj):
+            w0, w1, w2 = axes[k, 0], axes[k, 1], axes[k, 2]
+            r0, r1, r2 = F[0, 3] - orig[k, 0], F[1, 3] - orig[k, 1], F[2, 3] - orig[k, 2]
+            Jw[n, 0, k] = w1 * r2 - w2 * r1
+            Jw[n, 1, k] = w2 * r0 - w0 * r2
+            Jw[n, 2, k] = w0 * r1 - w1 * r0
+            Jw[n, 3, k] = w0
+            Jw[n, 4, k] = w1
+            Jw[n, 5, k] = w2
+
+
+@njit(cache=True, nogil=True)
+def _fk_jac_one(th, Rs, ps, ax, Ree, pee, s, J):  # pragma: no cover - compiled
+    """s (6,) and the Euler-rate Jacobian J (6, 8) of one configuration (geometric Jacobian
+    of the serial chain, then E(rpy)^-1 on the angular rows)."""
+    nj = Rs.shape[0]
+    _fk_jac_into(th, Rs, ps, ax, Ree, pee, True, s, J, np.empty((3, 3)), np.empty(3), np.empty((nj, 3)),
+                 np.empty((nj, 3)), np.empty((3, 3)))
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _fk_jac_into(th, Rs, ps, ax, Ree, pee, with_jac, s, J, R, p, axes, orig, T):  # pragma: no cover - compiled
+    """:func:`_fk_jac_one` on work arrays the caller owns: R (3, 3), p (3,), axes (8, 3),
+    orig (8, 3), T (3, 3) (a loop of calls allocates nothing); with_jac False: s only,
+    J left as it was. The full ``T = R R_k`` products stay (:func:`_walk`): dropping their exact 0
+    and 1 factors, as :func:`_fk` does, flips the sign of exact zeros, which here reaches J
+    through sin(+-pi)."""
+    nj = Rs.shape[0]
+    _walk(th, Rs, ps, ax, R, p, axes, orig, T)
     ee_pose(R, p, Ree, pee, T, s)
     if not with_jac:
         return

@@ -1,7 +1,8 @@
 """Fused, compiled evaluation of a whole candidate set (steps 4-10 of Algorithm 1).
 
-Pinocchio computes every candidate's frame Jacobian and placement (one call each); one numba
-call then does the rest without leaving compiled code: ZYX Euler angles and Euler-rate rows
+The compiled chain (:func:`services.domain.fastfk.frame_jacobians`, read from the Pinocchio model
+and equal to Pinocchio's frame placement and LOCAL_WORLD_ALIGNED Jacobian to the bit) gives every
+candidate's frame and Jacobian in one call; a second numba call then does the rest: ZYX Euler angles and Euler-rate rows
 (DESIGN decision 2), ``B(theta_bar)`` (eq. (4)), ``e0``, the terminal cost ``c(H)`` and the
 Riccati recursion of :func:`services.planner.riccati._kernel`. Equal to the step-by-step path
 (:meth:`services.planner.core.Planner.evaluate` with ``evaluator="numpy"``) to 1e-9 (tests).
@@ -12,9 +13,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import pinocchio as pin
 from numba import njit
 
+from services.domain.fastfk import chain, frame_jacobians
 from services.domain.robot import NPOSE, NTHETA, NU, FetchModel, wrap_scalar
 from services.planner.riccati import _kernel
 
@@ -28,22 +29,11 @@ def _wrap(a):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def _theta_to_q(theta, idx_q, nq_j, q_out):  # pragma: no cover - compiled
-    for n in range(theta.shape[0]):
-        for i in range(idx_q.shape[0]):
-            if nq_j[i] == 1:
-                q_out[n, idx_q[i]] = theta[n, i]
-            else:
-                q_out[n, idx_q[i]] = math.cos(theta[n, i])
-                q_out[n, idx_q[i] + 1] = math.sin(theta[n, i])
-
-
-@njit(cache=True, nogil=True)
-def _fused(Hom, Jw, cand, theta0, base_xy, r0, d, lower, upper, cont, dt, kappa, w_theta,
+def _fused(M, Jw, cand, theta0, base_xy, r0, d, lower, upper, cont, dt, kappa, w_theta,
            Rinv, Q, DSD, B, e0, cH, J_out, P0, q0):  # pragma: no cover - compiled
     N = cand.shape[0]
     for n in range(N):
-        R = Hom[n]
+        R = M[n]
         roll = math.atan2(R[2, 1], R[2, 2])
         pitch = math.atan2(-R[2, 0], math.hypot(R[0, 0], R[1, 0]))
         yaw = math.atan2(R[1, 0], R[0, 0])
@@ -171,39 +161,31 @@ def lag_owed(theta0, base_xy, th_prev, xy_prev, u_prev, cont, dt, owed):  # prag
 
 
 class FusedEvaluator:
-    """Evaluate candidate sets for one model; holds one Pinocchio ``Data`` (one per worker)."""
+    """Evaluate candidate sets for one model (its kinematic chain read from the Pinocchio model)."""
 
     def __init__(self, model: FetchModel):
         self.fm = model
-        self.data = model.create_data()
+        self._chain = chain(model)
         lim = model.limits
         self._lower = np.ascontiguousarray(lim.lower)
         self._upper = np.ascontiguousarray(lim.upper)
         self._cont = np.ascontiguousarray(lim.continuous)
         self._bounded = ~self._cont
         self._u_max = np.ascontiguousarray(lim.u_max, dtype=float)
-        self._idx_q = np.ascontiguousarray(model._idx_q)
-        self._nq_j = np.ascontiguousarray(model._nq_j)
 
     def __call__(self, cand, theta0, base_xy, r0, d, dt, kappa, w_theta, Rinv, Q, DSD):
         """cand : (N, 8) checked, finite -> (J* (N,), B (N, 6, 9), e0 (N, 6), cH (N,))."""
         N = cand.shape[0]
-        m = self.fm.model
-        q = np.empty((N, m.nq))
-        _theta_to_q(cand, self._idx_q, self._nq_j, q)
         Jw = np.empty((N, 6, NTHETA))
-        Hom = np.empty((N, 4, 4))
-        cfj, ufp, data, fid, lwa = pin.computeFrameJacobian, pin.updateFramePlacement, self.data, self.fm.ee_frame, pin.LOCAL_WORLD_ALIGNED
-        for n in range(N):
-            Jw[n] = cfj(m, data, q[n], fid, lwa)
-            Hom[n] = ufp(m, data, fid).homogeneous
+        M = np.empty((N, 3, 4))
+        frame_jacobians(cand, *self._chain, M, Jw)
         B = np.empty((N, NPOSE, NU))
         e0 = np.empty((N, NPOSE))
         cH = np.empty(N)
         J = np.empty(N)
         P0 = np.empty((N, NPOSE, NPOSE))
         q0 = np.empty((N, NPOSE))
-        _fused(Hom, Jw, cand, theta0, base_xy, r0, d, self._lower, self._upper, self._cont,
+        _fused(M, Jw, cand, theta0, base_xy, r0, d, self._lower, self._upper, self._cont,
                float(dt), float(kappa), float(w_theta), Rinv, Q, DSD, B, e0, cH, J, P0, q0)
         return J, B, e0, cH
 
