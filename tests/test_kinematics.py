@@ -244,6 +244,23 @@ def test_compiled_frame_jacobians_equal_pinocchio_to_the_bit(model):
         assert np.array_equal(M[n], H_ref[:3]), f"row {n}: max |dM| {np.abs(M[n] - H_ref[:3]).max():.3g}"
 
 
+def test_compiled_pose_of_one_configuration_equals_fk_unchecked_to_the_bit(model):
+    """The plant's and the sampler's f(theta) of one configuration (FastFK.pose: the compiled
+    chain, then numpy's arctan2 as fk_unchecked takes it) is Pinocchio's fk_unchecked to the bit,
+    signed zeros included, on configurations past the limits and at exact angles."""
+    from services.domain.fastfk import FastFK
+
+    rng = np.random.default_rng(12)
+    lo, hi = model.limits.lower.copy(), model.limits.upper.copy()
+    lo[model.limits.continuous], hi[model.limits.continuous] = -3 * np.pi, 3 * np.pi
+    th = rng.uniform(lo - 0.3, hi + 0.3, (3000, NTHETA))
+    th[:600] = rng.choice(np.array([0.0, -0.0, np.pi / 2, -np.pi / 2, np.pi, -np.pi, 1.0]), (600, NTHETA))
+    ff = FastFK(model)
+    for n in range(len(th)):
+        s, ref = ff.pose(th[n]), model.fk_unchecked(th[n])
+        assert np.array_equal(s, ref) and np.array_equal(np.signbit(s), np.signbit(ref)), f"row {n}: {s - ref}"
+
+
 def test_dls_at_the_euler_singularity_returns_nan_rows_instead_of_raising():
     """A configuration within the limits whose end effector points straight down or up (pitch
     exactly +-pi/2, where the Euler-rate rows of J are singular, DESIGN decision 2): the compiled

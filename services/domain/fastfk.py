@@ -61,14 +61,21 @@ def _identity_rotations(Rs):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def ee_pose(R, p, Ree, pee, T, s):  # pragma: no cover - compiled
-    """s (6,) = [x, y, z, roll, pitch, yaw] of the end effector from the last joint's world frame
-    (R (3, 3), p (3,)) and the frame's placement in it (Ree, pee); T (3, 3) is work space."""
+def ee_frame(R, p, Ree, pee, T, pos):  # pragma: no cover - compiled
+    """The end-effector frame from the last joint's world frame (R (3, 3), p (3,)) and the frame's
+    placement in it (Ree, pee): T (3, 3) = R Ree, pos (3,) = p + R pee (Pinocchio's products)."""
     for i in range(3):
-        s[i] = p[i] + R[i, 0] * pee[0] + R[i, 1] * pee[1] + R[i, 2] * pee[2]
+        pos[i] = p[i] + R[i, 0] * pee[0] + R[i, 1] * pee[1] + R[i, 2] * pee[2]
     for i in range(3):
         for j in range(3):
             T[i, j] = R[i, 0] * Ree[0, j] + R[i, 1] * Ree[1, j] + R[i, 2] * Ree[2, j]
+
+
+@njit(cache=True, nogil=True)
+def ee_pose(R, p, Ree, pee, T, s):  # pragma: no cover - compiled
+    """s (6,) = [x, y, z, roll, pitch, yaw] of the end effector (:func:`ee_frame`, T its work
+    space), the angles by libm's atan2."""
+    ee_frame(R, p, Ree, pee, T, s)
     s[3] = math.atan2(T[2, 1], T[2, 2])
     s[4] = math.atan2(-T[2, 0], math.hypot(T[0, 0], T[1, 0]))
     s[5] = math.atan2(T[1, 0], T[0, 0])
@@ -109,12 +116,35 @@ def _fk(theta, Rs, ps, ax, Ree, pee, out):  # pragma: no cover - compiled
         ee_pose(R, p, Ree, pee, T, out[n])
 
 
+@njit(cache=True, nogil=True)
+def _pose_parts(th, Rs, ps, ax, Ree, pee, s, num, den):  # pragma: no cover - compiled
+    """One configuration th (8,): s[:3] = the end-effector position, num / den (3,) = the
+    arguments of ``rpy_from_matrix``'s three arctan2 (roll, pitch, yaw), Pinocchio's frame."""
+    nj = Rs.shape[0]
+    R, T, p = np.empty((3, 3)), np.empty((3, 3)), np.empty(3)
+    _walk(th, Rs, ps, ax, R, p, np.empty((nj, 3)), np.empty((nj, 3)), T)
+    ee_frame(R, p, Ree, pee, T, s)
+    num[0], num[1], num[2] = T[2, 1], -T[2, 0], T[1, 0]
+    den[0], den[1], den[2] = T[2, 2], math.hypot(T[0, 0], T[1, 0]), T[0, 0]
+
+
 class FastFK:
-    """``FastFK(model)(theta (N, 8)) -> s (N, 6)``, same frame and convention as ``FetchModel.fk``."""
+    """``FastFK(model)(theta (N, 8)) -> s (N, 6)``, same frame and convention as ``FetchModel.fk``;
+    :meth:`pose` of one configuration is ``FetchModel.fk_unchecked``'s to the bit."""
 
     def __init__(self, model: FetchModel):
         self.Rs, self.ps, self.ax, self.Ree, self.pee = chain(model)
-        self(np.zeros((1, NTHETA)))  # compile / load the cache now
+        self(np.zeros((1, NTHETA)))  # compile / load the caches now
+        self.pose(np.zeros(NTHETA))
+
+    def pose(self, th: np.ndarray) -> np.ndarray:
+        """s (6,) of one configuration th (8,), float64 and checked: the compiled chain (Pinocchio's
+        frame to the bit), then numpy's arctan2 on the three angles as ``fk_unchecked`` takes them
+        (numpy's SIMD arctan2 and libm's atan2 differ in the last bit on some inputs)."""
+        s, num, den = np.empty(6), np.empty(3), np.empty(3)
+        _pose_parts(th, self.Rs, self.ps, self.ax, self.Ree, self.pee, s, num, den)
+        s[3:] = np.arctan2(num, den)
+        return s
 
     def __call__(self, theta: np.ndarray) -> np.ndarray:
         th = np.ascontiguousarray(theta, dtype=np.float64)
@@ -159,15 +189,16 @@ def frame_jacobians(theta, Rs, ps, ax, Ree, pee, M, Jw):  # pragma: no cover - c
     (a_k x (p - o_k); a_k). What ``pin.computeFrameJacobian(.., LOCAL_WORLD_ALIGNED)`` and
     ``pin.updateFramePlacement`` give, equal to the bit (tests/test_kinematics.py)."""
     nj = Rs.shape[0]
-    R, T, p = np.empty((3, 3)), np.empty((3, 3)), np.empty(3)
+    R, T, p, pos = np.empty((3, 3)), np.empty((3, 3)), np.empty(3), np.empty(3)
     axes, orig = np.empty((nj, 3)), np.empty((nj, 3))
     for n in range(theta.shape[0]):
         _walk(theta[n], Rs, ps, ax, R, p, axes, orig, T)
         F = M[n]
+        ee_frame(R, p, Ree, pee, T, pos)
         for i in range(3):
-            F[i, 3] = p[i] + R[i, 0] * pee[0] + R[i, 1] * pee[1] + R[i, 2] * pee[2]
+            F[i, 3] = pos[i]
             for j in range(3):
-                F[i, j] = R[i, 0] * Ree[0, j] + R[i, 1] * Ree[1, j] + R[i, 2] * Ree[2, j]
+                F[i, j] = T[i, j]
         for k in range(nj):
             w0, w1, w2 = axes[k, 0], axes[k, 1], axes[k, 2]
             r0, r1, r2 = F[0, 3] - orig[k, 0], F[1, 3] - orig[k, 1], F[2, 3] - orig[k, 2]

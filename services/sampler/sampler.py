@@ -257,12 +257,12 @@ class CVAESampler:
         self._np_decoder = NumpyDecoder(self.net) if engine == "numpy" else None
         self._collision = SelfCollision(self.model) if self_collision else None
         self.last_counts: dict = {}
-        self._fk = FastFK(self.model) if engine == "numpy" else self.model.fk
+        self._pose_fk = FastFK(self.model)
+        self._fk = self._pose_fk if engine == "numpy" else self.model.fk
         lim = self.model.limits
         self._bounded = ~lim.continuous
         self._lo, self._hi = lim.lower.copy(), lim.upper.copy()
         self._lo_tol, self._hi_tol = lim.lower - LIMIT_TOLERANCE, lim.upper + LIMIT_TOLERANCE
-        self._data = self.model.create_data()  # for f(theta0): the model's default data is the planner's
         self._dls = FastDLS(self.model)
         Rs, ps, ax = self._dls.chain[:3]
         self._no_broad = (Rs, ps, ax, np.zeros(0, np.int64), np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros((0, 3)),
@@ -303,9 +303,9 @@ class CVAESampler:
         return th[:n], err[:n], score[:n], int(n_lim)
 
     def _pose(self, theta0: np.ndarray) -> np.ndarray:
-        """``FetchModel.fk(theta0)`` (8,) -> (6,) on the sampler's own Pinocchio data, without
-        its input checks (theta0 is checked by :meth:`_check`): ``fk_unchecked``, equal bit for bit."""
-        return self.model.fk_unchecked(theta0, self._data)
+        """``FetchModel.fk(theta0)`` (8,) -> (6,) without its input checks (theta0 is checked by
+        :meth:`_check`): the compiled chain's ``FastFK.pose``, equal to it bit for bit."""
+        return self._pose_fk.pose(theta0)
 
     def _check_pose(self, s: np.ndarray, phi: float) -> None:
         # Shoulder centre rotates with the heading about z.

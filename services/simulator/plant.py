@@ -17,6 +17,7 @@ import numpy as np
 from numba import njit
 
 from services.domain.errors import DarcValueError, check_array
+from services.domain.fastfk import FastFK
 from services.domain.robot import NTHETA, NU, FetchModel, integrate_1d
 
 log = logging.getLogger(__name__)
@@ -74,6 +75,7 @@ class KinematicPlant:
         self._saturated = False
         self.saturations = 0
         self._bounded = np.ascontiguousarray(~model.limits.continuous)
+        self._fk = FastFK(model)  # FetchModel.fk of one configuration, to the bit
         lim = model.limits  # load the compiled step now, not on the first command
         _kinematic_step(np.zeros(3), np.zeros(NTHETA - 1), np.zeros(NU), float(dt), lim.u_max, self._bounded,
                         lim.lower, lim.upper, np.empty(3), np.empty(NTHETA), np.empty(NU))
@@ -97,7 +99,7 @@ class KinematicPlant:
 
     def _state(self, th: np.ndarray) -> RobotState:
         """The state at configuration th (8,), a new array the state keeps."""
-        ee = self.model.fk_unchecked(th)  # th is built by the caller: FetchModel.fk without its checks
+        ee = self._fk.pose(th)  # th is built by the caller: FetchModel.fk without its checks
         ee[:2] += self._base[:2]
         return RobotState(self._base.copy(), th, ee, self._saturated)
 
