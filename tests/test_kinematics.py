@@ -326,6 +326,24 @@ def test_compiled_wrap_equals_numpy_bit_for_bit(values, shape):
         assert np.array_equal(wrap_angle(a.T).view(np.int64), _wrap_numpy(a.T.copy()).view(np.int64))
 
 
+def test_mod_two_pi_equals_numpys_remainder_bit_for_bit():
+    """robot.mod_two_pi skips fmod on (-2 pi, 4 pi): at and next to every edge of its three
+    ranges (0, +-2 pi, 4 pi, +-pi around the wrap's shift), signed zeros, tiny values, NaN and
+    inf, and 200 000 random values, it gives np.remainder(x, 2 pi)'s bits."""
+    from services.domain.robot import mod_two_pi
+
+    two_pi = 2 * np.pi
+    edges = np.array([0.0, two_pi, -two_pi, 2 * two_pi, np.pi, -np.pi, 3 * np.pi])
+    near = np.concatenate([edges, np.nextafter(edges, np.inf), np.nextafter(edges, -np.inf)])
+    special = np.array([-0.0, 5e-324, -5e-324, 1e-300, -1e-300, np.nan, np.inf, -np.inf, 1e300, -1e300])
+    rng = np.random.default_rng(5)
+    x = np.concatenate([near, special, rng.uniform(-3 * two_pi, 3 * two_pi, 200_000)])
+    got = np.array([mod_two_pi(v) for v in x])
+    with np.errstate(invalid="ignore"):  # inf % 2 pi is NaN
+        want = np.remainder(x, two_pi)
+    assert np.array_equal(got.view(np.int64), want.view(np.int64)), x[got.view(np.int64) != want.view(np.int64)][:5]
+
+
 @settings(max_examples=100, deadline=None)
 @given(st.lists(st.floats(-50.0, 50.0), min_size=16, max_size=16))
 def test_wrapped_delta_fast_path_equals_the_general_one(model, v):

@@ -65,10 +65,24 @@ def default_urdf() -> Path:
 
 
 @njit(cache=True, nogil=True)
+def mod_two_pi(x):  # pragma: no cover - compiled
+    """``x % (2 pi)`` of one float64 with Python's (numpy's remainder's) result, without fmod on
+    (-2 pi, 4 pi) but at 0: there fmod(x, 2 pi) is x itself, or x - 2 pi exactly (Sterbenz) on
+    [2 pi, 4 pi), and a negative remainder has 2 pi added, as Python does (tested bit for bit)."""
+    if x > 0.0 and x < _TWO_PI:
+        return x
+    if x >= _TWO_PI and x < 2.0 * _TWO_PI:
+        return x - _TWO_PI
+    if x < 0.0 and x > -_TWO_PI:
+        return x + _TWO_PI
+    return x % _TWO_PI
+
+
+@njit(cache=True, nogil=True)
 def wrap_scalar(a):  # pragma: no cover - compiled
-    """wrap_angle of one float64: the same two operations as the numpy path (numba's float % is
-    Python's, i.e. numpy's remainder; equal bit for bit, tested)."""
-    w = (a + _PI) % _TWO_PI - _PI
+    """wrap_angle of one float64: the same two operations as the numpy path (the remainder by
+    :func:`mod_two_pi`, numpy's remainder; equal bit for bit, tested)."""
+    w = mod_two_pi(a + _PI) - _PI
     return _PI if w == -_PI else w
 
 

@@ -91,10 +91,6 @@ class NumpyDecoder:
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "cvae" / "cvae.pt"
 
-_PI = math.pi
-_TWO_PI = 2.0 * math.pi
-
-
 @njit(cache=True, nogil=True)
 def _filter(cand, s, theta0, bounded, lo, hi, mse_tol, Rs, ps, ax, Ree, pee,
             th_out, err_out, score_out):  # pragma: no cover - compiled
@@ -103,8 +99,7 @@ def _filter(cand, s, theta0, bounded, lo, hi, mse_tol, Rs, ps, ax, Ree, pee,
 
     cand (N, 8) -> rows kept into th_out (N, 8), err_out (N, 6), score_out (N,), in order;
     returns (kept, dropped for limits or non-finite). Same arithmetic in the same order as
-    numpy: ``wrap_angle`` is ``(a + pi) mod 2 pi - pi`` with Python's float mod (numpy's
-    remainder), the 6-term sum is sequential and the 8-term sum is numpy's pairwise tree.
+    numpy: ``wrap_angle`` is ``wrap_scalar`` (numpy's remainder), the 6-term sum is sequential and the 8-term sum is numpy's pairwise tree.
     """
     N = cand.shape[0]
     f = np.empty((N, 6))
@@ -123,11 +118,7 @@ def _filter(cand, s, theta0, bounded, lo, hi, mse_tol, Rs, ps, ax, Ree, pee,
             continue
         for j in range(6):
             e = f[i, j] - s[j]
-            if j >= 3:
-                e = (e + _PI) % _TWO_PI - _PI
-                if e == -_PI:
-                    e = _PI
-            err_out[n, j] = e
+            err_out[n, j] = wrap_scalar(e) if j >= 3 else e
         sq = 0.0
         for j in range(6):
             sq += err_out[n, j] * err_out[n, j]
