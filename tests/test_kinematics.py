@@ -240,8 +240,9 @@ def test_compiled_frame_jacobians_equal_pinocchio_to_the_bit(model):
     for n in range(len(th)):
         J_ref = pin.computeFrameJacobian(model.model, data, q[n], model.ee_frame, pin.LOCAL_WORLD_ALIGNED)
         H_ref = pin.updateFramePlacement(model.model, data, model.ee_frame).homogeneous
-        assert np.array_equal(Jw[n], J_ref), f"row {n}: max |dJ| {np.abs(Jw[n] - J_ref).max():.3g}"
-        assert np.array_equal(M[n], H_ref[:3]), f"row {n}: max |dM| {np.abs(M[n] - H_ref[:3]).max():.3g}"
+        # the bits, so that -0.0 against +0.0 shows (atan2(+-0, -1) is +-pi in the evaluation)
+        assert np.array_equal(Jw[n].view(np.int64), J_ref.view(np.int64)), f"row {n}: {Jw[n] - J_ref}"
+        assert np.array_equal(M[n].view(np.int64), np.ascontiguousarray(H_ref[:3]).view(np.int64)), f"row {n}"
 
 
 def test_compiled_pose_of_one_configuration_equals_fk_unchecked_to_the_bit(model):

@@ -10,9 +10,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 from services.domain.errors import DarcValueError, check_array, check_spd
+from services.domain.jit import njit
 from services.domain.robot import NPOSE, NU, wrap_angle, wrap_scalar
 
 DT = 0.1

@@ -12,8 +12,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
+from services.domain.jit import njit
 from services.domain.robot import NTHETA, FetchModel
 
 _AXES = {"RX": 0, "RUBX": 0, "RY": 1, "RUBY": 1, "RZ": 2, "RUBZ": 2}
@@ -186,7 +186,7 @@ def _walk(th, Rs, ps, ax, R, p, axes, orig, T):  # pragma: no cover - compiled
 def frame_jacobians(theta, Rs, ps, ax, Ree, pee, M, Jw):  # pragma: no cover - compiled
     """The end-effector frame of theta (N, 8) into M (N, 3, 4) = [R | p] (world) and its geometric
     Jacobian into Jw (N, 6, 8), rows [v; w] in LOCAL_WORLD_ALIGNED: joint k's column is
-    (a_k x (p - o_k); a_k). What ``pin.computeFrameJacobian(.., LOCAL_WORLD_ALIGNED)`` and
+    ((o_k - p) x a_k; a_k). What ``pin.computeFrameJacobian(.., LOCAL_WORLD_ALIGNED)`` and
     ``pin.updateFramePlacement`` give, equal to the bit (tests/test_kinematics.py)."""
     nj = Rs.shape[0]
     R, T, p, pos = np.empty((3, 3)), np.empty((3, 3)), np.empty(3), np.empty(3)
@@ -201,10 +201,10 @@ def frame_jacobians(theta, Rs, ps, ax, Ree, pee, M, Jw):  # pragma: no cover - c
                 F[i, j] = T[i, j]
         for k in range(nj):
             w0, w1, w2 = axes[k, 0], axes[k, 1], axes[k, 2]
-            r0, r1, r2 = F[0, 3] - orig[k, 0], F[1, 3] - orig[k, 1], F[2, 3] - orig[k, 2]
-            Jw[n, 0, k] = w1 * r2 - w2 * r1
-            Jw[n, 1, k] = w2 * r0 - w0 * r2
-            Jw[n, 2, k] = w0 * r1 - w1 * r0
+            r0, r1, r2 = orig[k, 0] - F[0, 3], orig[k, 1] - F[1, 3], orig[k, 2] - F[2, 3]
+            Jw[n, 0, k] = r1 * w2 - r2 * w1  # (o_k - p) x a_k: Pinocchio's form, its zeros' signs too
+            Jw[n, 1, k] = r2 * w0 - r0 * w2
+            Jw[n, 2, k] = r0 * w1 - r1 * w0
             Jw[n, 3, k] = w0
             Jw[n, 4, k] = w1
             Jw[n, 5, k] = w2

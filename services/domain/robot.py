@@ -25,9 +25,9 @@ from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
-from numba import njit
 
 from services.domain.errors import check_array
+from services.domain.jit import njit
 
 NTHETA = 8
 """Length of theta = [phi, q2..q8]."""

@@ -13,9 +13,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
 from services.domain.fastfk import chain, frame_jacobians
+from services.domain.jit import njit
 from services.domain.robot import NPOSE, NTHETA, NU, FetchModel, wrap_scalar
 from services.planner.riccati import _kernel
 

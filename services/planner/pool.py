@@ -225,8 +225,8 @@ def warm_request(cfg: PlannerConfig, hold: float = 0.0) -> None:
 
 
 class PlanPool:
-    """Worker pool for plan requests: ``kind`` 'thread' (``size`` threads; Pinocchio holds the
-    GIL, the numba kernels release it) or 'process' (``size`` processes). A request's candidate
+    """Worker pool for plan requests: ``kind`` 'thread' (``size`` threads; the numba kernels
+    release the GIL, the Python between them holds it) or 'process' (``size`` processes). A request's candidate
     set is evaluated by one worker in one batched call (splitting a set over workers measured
     slower: ``darc bench pool``)."""
 

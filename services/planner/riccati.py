@@ -39,11 +39,11 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
 
 from services.domain.errors import DarcValueError, check_array, check_spd
 from services.domain.cost import CostWeights, pose_error
 from services.domain.human import D_DEFAULT, Disturbance
+from services.domain.jit import njit
 from services.domain.robot import NPOSE, NU, wrap_angle
 
 __all__ = ["CostWeights", "Disturbance", "D_DEFAULT", "pose_error"]  # re-exported: the recursion's inputs

@@ -20,9 +20,9 @@ import warnings
 import coal
 import numpy as np
 import pinocchio as pin
-from numba import njit
 
 from services.domain.fastfk import joint_chain
+from services.domain.jit import njit
 from services.domain.robot import FetchModel
 
 BROAD_MARGIN = 1e-4

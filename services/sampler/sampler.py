@@ -12,7 +12,7 @@ the network and the offset is added back, so candidates stay next to the given `
 
 Speed (issue 17): a draw is a function of (theta0, K, seed) and stays so bit for bit. theta0
 is checked once on entry; after that the draw calls no input checks: ``f(theta0)`` runs the
-same Pinocchio calls as ``FetchModel.fk`` on the sampler's own data, the limit and pose filter
+compiled chain (``FastFK.pose``, ``FetchModel.fk``'s values to the bit), the limit and pose filter
 and the score are one compiled pass (:func:`_filter`, same arithmetic in the same order as the
 numpy statements of :func:`filter_reference`), and the self-collision check is one batched
 Pinocchio call. tests/test_sampler_speed.py compares each against the plain code.
@@ -25,9 +25,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from numba import njit
 
 from services.domain.errors import DarcValueError, check_array
+from services.domain.jit import njit
 from services.domain.robot import NTHETA, FetchModel, clip_bounded_1d, within_rows, wrap_angle, wrap_scalar
 from services.domain.candidates import CandidateSet, seeded_normals
 from services.domain.fastfk import FastDLS, FastFK, _dls, _fk
@@ -99,7 +99,8 @@ def _filter(cand, s, theta0, bounded, lo, hi, mse_tol, Rs, ps, ax, Ree, pee,
 
     cand (N, 8) -> rows kept into th_out (N, 8), err_out (N, 6), score_out (N,), in order;
     returns (kept, dropped for limits or non-finite). Same arithmetic in the same order as
-    numpy: ``wrap_angle`` is ``wrap_scalar`` (numpy's remainder), the 6-term sum is sequential and the 8-term sum is numpy's pairwise tree.
+    numpy: ``wrap_angle`` is ``wrap_scalar`` (numpy's remainder), the 6-term sum is sequential
+    and the 8-term sum is numpy's pairwise tree.
     """
     N = cand.shape[0]
     f = np.empty((N, 6))

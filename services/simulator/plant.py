@@ -14,10 +14,10 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
-from numba import njit
 
 from services.domain.errors import DarcValueError, check_array
 from services.domain.fastfk import FastFK
+from services.domain.jit import njit
 from services.domain.robot import NTHETA, NU, FetchModel, integrate_1d
 
 log = logging.getLogger(__name__)
