@@ -85,7 +85,7 @@ def test_refine_batch_equals_the_statements_it_replaced(fm, refine):
     th, er, ok, proven = smp._refine_batch(cand, err, rows, s)
     if refine:
         th_ref, er_ref = smp._dls(cand[rows], s, iters=smp.refine_iters)
-        ok_ref = smp._within(th_ref)
+        ok_ref = ((th_ref[:, b] >= lim.lower[b]) & (th_ref[:, b] <= lim.upper[b])).all(axis=1)  # numpy's; NaN fails
     else:
         th_ref, er_ref, ok_ref = cand[rows], err[rows], np.ones(len(rows), dtype=bool)
     assert np.array_equal(th.view(np.int64), th_ref.view(np.int64)) and np.array_equal(er.view(np.int64), er_ref.view(np.int64))

@@ -77,11 +77,11 @@ def _writable(base: Path) -> bool:
     return os.access(base, os.W_OK)
 
 
-def _prune(base: Path, current: str, now: float | None = None) -> None:
+def _prune(base: Path, current: str) -> None:
     """Remove our cache directories in base (``numba-`` and 16 hex digits) but ``current``, the
     :data:`KEEP_OLDER` newest of the others and any modified within :data:`KEEP_S` seconds (a
     process that is still running may write into it)."""
-    now = time.time() if now is None else now
+    now = time.time()
     try:
         dirs = [(d.stat().st_mtime, d) for d in base.iterdir()
                 if d.name != current and OURS.fullmatch(d.name) and d.is_dir()]

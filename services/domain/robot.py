@@ -329,7 +329,8 @@ class FetchModel:
     def fk_unchecked(self, th: np.ndarray, data: pin.Data | None = None) -> np.ndarray:
         """:meth:`fk` of one configuration th (8,), float64 and already checked -> s (6,): the
         same Pinocchio call and :func:`rpy_from_matrix` on a batch of one, without the batch's
-        loop and copies (equal bit for bit, tested; the plant calls it every step)."""
+        loop and copies (equal bit for bit, tested). The reference that the compiled
+        ``fastfk.FastFK.pose`` of the plant and the sampler equals to the bit (tested)."""
         data = data or self.data
         q = np.empty(self.model.nq)
         _fill_q(th, self._q1, self._th1, self._q2, self._th2, q)

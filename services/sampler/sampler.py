@@ -261,7 +261,6 @@ class CVAESampler:
                           np.zeros(0), np.zeros((0, 2), np.int64))  # the broad phase's types, for no screening
         if engine == "numpy":
             self._filter(np.zeros((1, NTHETA)), np.zeros(6), np.zeros(NTHETA))  # compile / load the caches now
-        self._within(np.zeros((1, NTHETA)))
         self._refine_batch(np.zeros((1, NTHETA)), np.zeros((1, 6)), np.zeros(1, np.int64), np.zeros(6))
         _limit_state((self._lo + self._hi) / 2, self._bounded, self._lo, self._hi, self._lo_tol, self._hi_tol)
         _unwrap_offset(np.zeros(NTHETA), self._cont, np.empty(NTHETA), np.empty(NTHETA))
@@ -411,9 +410,3 @@ class CVAESampler:
                      self._lo, self._hi, col is not None, *(col.broad if col is not None else self._no_broad),
                      BROAD_MARGIN, th, er, ok, proven)
         return th, er, ok, proven
-
-    def _within(self, th: np.ndarray) -> np.ndarray:
-        """``FetchModel.within_limits(th)`` (N, 8) -> (N,) bool, compiled (comparisons only)."""
-        out = np.empty(len(th), dtype=np.bool_)
-        within_rows(th, self._bounded, self._lo, self._hi, 0.0, out)
-        return out
